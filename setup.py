@@ -1,0 +1,25 @@
+from setuptools import find_packages, setup
+
+setup(
+    name="torchflow",
+    version="0.1.0",
+    description="Functional flowlines of tangent vector fields on triangle meshes, in PyTorch",
+    long_description=open("README.md", encoding="utf-8").read(),
+    long_description_content_type="text/markdown",
+    license="MIT",
+    packages=find_packages(include=["torchflow", "torchflow.*"]),
+    python_requires=">=3.9",
+    install_requires=[
+        "torch>=2.1",
+        "numpy>=1.22",
+        "scipy>=1.9",
+        "torchdiffeq>=0.2.3",
+        "trimesh>=4.0",
+        "tqdm>=4.60",
+    ],
+    extras_require={
+        "dev": ["pytest>=7", "matplotlib>=3.5", "rtree>=1.0"],
+        "viz": ["matplotlib>=3.5", "pyvista>=0.40"],
+    },
+    entry_points={"console_scripts": ["torchflow=torchflow.cli:main"]},
+)

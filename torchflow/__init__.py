@@ -1,0 +1,26 @@
+"""torchflow: functional flowlines of tangent vector fields on triangle meshes.
+
+A face field v becomes the sparse derivation D_v = I_FV [v]•ᵀ grad, and the flowlines
+from every vertex are X(t) = exp(t D_v) X.
+"""
+import warnings
+
+# torch flags every CSR construction as beta; the operations used here are stable.
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
+
+from . import meshes, operators  # noqa: E402
+from .mesh import TriMesh  # noqa: E402
+from .operators import CovariantDerivative, covariant_derivative  # noqa: E402
+from .validation import MeshError, MeshWarning  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CovariantDerivative",
+    "MeshError",
+    "MeshWarning",
+    "TriMesh",
+    "covariant_derivative",
+    "meshes",
+    "operators",
+]

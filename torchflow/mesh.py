@@ -1,0 +1,325 @@
+"""Triangle meshes as torch tensors, with cached geometry and topology.
+
+A :class:`TriMesh` holds vertex positions X (|V|×3, float32 or float64) and faces
+F (|F|×3, long, counter-clockwise seen from outside). Everything derived from them
+(normals, areas, edges, boundary, components) is computed once, on the mesh's device
+and dtype, and cached on the object. Meshes are treated as immutable: ``.to()``,
+``.with_vertices()`` and ``.repair()`` return new meshes.
+"""
+from __future__ import annotations
+
+import math
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import topology
+from .validation import MeshError, check_mesh, repair_mesh
+
+_FLOAT_DTYPES = (torch.float32, torch.float64)
+
+
+def _as_vertex_tensor(vertices, dtype, device):
+    if isinstance(vertices, np.ndarray):
+        if not np.issubdtype(vertices.dtype, np.floating):
+            raise MeshError(f"vertices must be a float array, got dtype {vertices.dtype}")
+        vertices = torch.from_numpy(np.ascontiguousarray(vertices))
+    elif not isinstance(vertices, torch.Tensor):
+        raise TypeError(f"vertices must be a torch.Tensor or numpy array, got {type(vertices).__name__}")
+    if dtype is None and vertices.dtype == torch.float16:
+        raise MeshError("vertices must be float32 or float64, got torch.float16")
+    return vertices.to(device=device, dtype=dtype)
+
+
+def _as_face_tensor(faces, device):
+    if isinstance(faces, np.ndarray):
+        if not np.issubdtype(faces.dtype, np.integer):
+            raise MeshError(f"faces must be an integer array, got dtype {faces.dtype}")
+        faces = torch.from_numpy(np.ascontiguousarray(faces))
+    elif not isinstance(faces, torch.Tensor):
+        raise TypeError(f"faces must be a torch.Tensor or numpy array, got {type(faces).__name__}")
+    if faces.dtype.is_floating_point or faces.dtype.is_complex or faces.dtype == torch.bool:
+        raise MeshError(f"faces must be an integer tensor, got {faces.dtype}")
+    return faces.to(device=device, dtype=torch.long)
+
+
+class TriMesh:
+    """A triangle mesh with cached geometry.
+
+    Parameters
+    ----------
+    vertices : (|V|, 3) float32 or float64 tensor or numpy array
+        Vertex positions. Autograd through them is kept: geometry computed from a
+        mesh whose vertices require grad is differentiable.
+    faces : (|F|, 3) integer tensor or numpy array
+        Vertex indices of each triangle, counter-clockwise (normals by the right-hand
+        rule). Stored as ``torch.long`` on the vertices' device.
+    validate : bool, default True
+        Run :func:`torchflow.validation.check_mesh`: raises :class:`MeshError` on broken
+        input (shapes, dtypes, NaN/inf, out-of-range or repeated indices, zero-area
+        faces, non-manifold edges, inconsistent orientation) and warns on pinch
+        vertices and fold-overs.
+    dtype, device : optional
+        Convert the vertices on construction.
+
+    Notes
+    -----
+    Vertices that no face references are kept (indices are never changed behind your
+    back); they have zero vertex area, and the flow leaves them where they are.
+    ``repair(remove_unreferenced=True)`` drops them explicitly.
+    """
+
+    def __init__(self, vertices, faces, *, validate=True, dtype=None, device=None):
+        if dtype is not None and dtype not in _FLOAT_DTYPES:
+            raise MeshError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        self.vertices = _as_vertex_tensor(vertices, dtype, device)
+        self.faces = _as_face_tensor(faces, self.vertices.device)
+        if validate:
+            check_mesh(self.vertices, self.faces)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def load(cls, path, *, validate=True, dtype=torch.float64, device=None):
+        """Read an OBJ, OFF, PLY or STL file through trimesh.
+
+        Vertices are neither merged, dropped nor reordered: OBJ and OFF files are
+        parsed here (trimesh would drop unreferenced vertices even with
+        ``process=False``); PLY and STL go through ``trimesh.load(process=False)``.
+        STL stores each triangle's corners separately, so an STL mesh has 3|F|
+        vertices until ``repair(merge_duplicates=True)``.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"mesh file not found: {path}")
+        suffix = path.suffix.lower()
+        if suffix == ".obj":
+            vertices, faces = _read_obj(path)
+        elif suffix == ".off":
+            vertices, faces = _read_off(path)
+        elif suffix in (".ply", ".stl"):
+            import trimesh
+
+            loaded = trimesh.load(str(path), process=False, force="mesh")
+            vertices, faces = np.asarray(loaded.vertices), np.asarray(loaded.faces)
+        else:
+            raise MeshError(f"unsupported mesh format {suffix!r} (use .obj, .off, .ply or .stl): {path}")
+        if len(faces) == 0:
+            raise MeshError(f"no triangles in {path}")
+        return cls(vertices, faces, validate=validate, dtype=dtype, device=device)
+
+    @classmethod
+    def from_trimesh(cls, mesh, *, validate=True, dtype=torch.float64, device=None):
+        """Build from a ``trimesh.Trimesh`` (its vertex order and faces kept as they are)."""
+        return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces), validate=validate, dtype=dtype, device=device)
+
+    def to_trimesh(self):
+        """A ``trimesh.Trimesh`` with the same vertices and faces (``process=False``)."""
+        import trimesh
+
+        return trimesh.Trimesh(
+            self.vertices.detach().cpu().numpy(), self.faces.cpu().numpy(), process=False
+        )
+
+    def to(self, device=None, dtype=None):
+        """A copy on another device and/or float dtype (no re-validation)."""
+        if dtype is not None and dtype not in _FLOAT_DTYPES:
+            raise MeshError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        return TriMesh(self.vertices.to(device=device, dtype=dtype), self.faces.to(device=device), validate=False)
+
+    def with_vertices(self, vertices):
+        """The same connectivity with new positions (e.g. a deformed or grad-tracking copy)."""
+        vertices = _as_vertex_tensor(vertices, None, self.device)
+        if vertices.shape != self.vertices.shape:
+            raise MeshError(f"vertices must have shape {tuple(self.vertices.shape)}, got {tuple(vertices.shape)}")
+        return TriMesh(vertices, self.faces, validate=False)
+
+    def repair(self, *, drop_degenerate=True, remove_unreferenced=True, merge_duplicates=False):
+        """Return ``(repaired_mesh, report)``; see :func:`torchflow.validation.repair_mesh`."""
+        vertices, faces, report = repair_mesh(
+            self.vertices,
+            self.faces,
+            drop_degenerate=drop_degenerate,
+            remove_unreferenced=remove_unreferenced,
+            merge_duplicates=merge_duplicates,
+        )
+        return TriMesh(vertices, faces, validate=True), report
+
+    # ------------------------------------------------------------------ basic facts
+    @property
+    def n_vertices(self) -> int:
+        return self.vertices.shape[0]
+
+    @property
+    def n_faces(self) -> int:
+        return self.faces.shape[0]
+
+    @property
+    def device(self):
+        return self.vertices.device
+
+    @property
+    def dtype(self):
+        return self.vertices.dtype
+
+    def __repr__(self):
+        return f"TriMesh(n_vertices={self.n_vertices}, n_faces={self.n_faces}, dtype={self.dtype}, device={self.device})"
+
+    # ------------------------------------------------------------------ geometry
+    @cached_property
+    def face_corners(self):
+        """(|F|, 3, 3): positions of the three corners of each face."""
+        return self.vertices[self.faces]
+
+    @cached_property
+    def _face_cross(self):
+        p = self.face_corners
+        return torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+
+    @cached_property
+    def face_areas(self):
+        """(|F|,): triangle areas A_F."""
+        return 0.5 * torch.linalg.vector_norm(self._face_cross, dim=1)
+
+    @cached_property
+    def face_normals(self):
+        """(|F|, 3): unit normals N, oriented by the counter-clockwise corner order."""
+        return self._face_cross / (2.0 * self.face_areas).unsqueeze(1)
+
+    @cached_property
+    def face_centroids(self):
+        """(|F|, 3): centroids of the faces."""
+        return self.face_corners.mean(dim=1)
+
+    @cached_property
+    def vertex_areas(self):
+        """(|V|,): barycentric vertex areas A_V(i) = (1/3) Σ_{f ∋ i} A_F(f) (0 if unreferenced)."""
+        third = (self.face_areas / 3.0).unsqueeze(1).expand(-1, 3)
+        return torch.zeros(self.n_vertices, dtype=self.dtype, device=self.device).index_add(
+            0, self.faces.reshape(-1), third.reshape(-1)
+        )
+
+    @cached_property
+    def total_area(self):
+        """Scalar tensor: A_M = Σ_f A_F(f)."""
+        return self.face_areas.sum()
+
+    @cached_property
+    def characteristic_length(self) -> float:
+        """r_M = sqrt(A_M / 4π), the radius of the sphere with the mesh's area (a float)."""
+        return math.sqrt(float(self.total_area) / (4.0 * math.pi))
+
+    @cached_property
+    def bbox_diagonal(self) -> float:
+        extent = self.vertices.detach().amax(0) - self.vertices.detach().amin(0)
+        return float(torch.linalg.vector_norm(extent))
+
+    @cached_property
+    def edge_lengths(self):
+        """(|E|,): lengths of the unique edges, in the order of :attr:`edges`."""
+        e = self.edges
+        return torch.linalg.vector_norm(self.vertices[e[:, 1]] - self.vertices[e[:, 0]], dim=1)
+
+    @cached_property
+    def mean_edge_length(self) -> float:
+        return float(self.edge_lengths.detach().mean())
+
+    # ------------------------------------------------------------------ topology
+    @cached_property
+    def _edge_topology(self):
+        return topology.edge_topology(self.faces)
+
+    @property
+    def edges(self):
+        """(|E|, 2) long: unique undirected edges, ``edges[:, 0] < edges[:, 1]``."""
+        return self._edge_topology.edges
+
+    @property
+    def face_edges(self):
+        """(|F|, 3) long: edge index of the half-edge ``faces[f, a] → faces[f, (a+1) % 3]``."""
+        return self._edge_topology.face_edges
+
+    @cached_property
+    def face_adjacency(self):
+        """(P, 2) long: pairs of faces that share an edge."""
+        return topology.face_adjacency(self.faces)
+
+    @cached_property
+    def boundary_edges(self):
+        """(B, 2) long: edges used by one face only, oriented as in that face."""
+        return topology.boundary_edges(self.faces)
+
+    @cached_property
+    def boundary_loops(self):
+        """list of 1-D long tensors: the boundary loops' vertices in order."""
+        return topology.boundary_loops(self.faces)
+
+    @property
+    def is_closed(self) -> bool:
+        """True when every edge has two faces (no boundary)."""
+        return self.boundary_edges.shape[0] == 0
+
+    @cached_property
+    def euler_characteristic(self) -> int:
+        """χ = V_referenced − E + F."""
+        return topology.euler_characteristic(self.faces, self.n_vertices)
+
+    @cached_property
+    def _components(self):
+        return topology.connected_components(self.faces, self.n_vertices)
+
+    @property
+    def n_components(self) -> int:
+        """Number of vertex-connected components."""
+        return self._components[0]
+
+    @property
+    def component_labels(self):
+        """(|V|,) long: component id of each vertex."""
+        return self._components[1]
+
+    @property
+    def genus(self) -> int:
+        """(2·components − χ − boundary loops) / 2, meaningful for manifold meshes."""
+        return (2 * self.n_components - self.euler_characteristic - len(self.boundary_loops)) // 2
+
+
+def _read_obj(path):
+    vertices, faces = [], []
+    with open(path, encoding="utf-8", errors="replace") as handle:
+        for line_number, line in enumerate(handle, 1):
+            parts = line.split()
+            if not parts:
+                continue
+            if parts[0] == "v":
+                vertices.append([float(x) for x in parts[1:4]])
+            elif parts[0] == "f":
+                corners = [int(p.split("/")[0]) for p in parts[1:]]
+                if len(corners) < 3:
+                    raise MeshError(f"{path}:{line_number}: a face needs at least 3 corners")
+                # OBJ indices are 1-based, negative ones count back from the last vertex read.
+                corners = [c - 1 if c > 0 else len(vertices) + c for c in corners]
+                faces.extend([corners[0], corners[i], corners[i + 1]] for i in range(1, len(corners) - 1))
+    return np.asarray(vertices, dtype=np.float64).reshape(-1, 3), np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+
+
+def _read_off(path):
+    with open(path, encoding="utf-8", errors="replace") as handle:
+        tokens = [line.split("#")[0].split() for line in handle]
+    tokens = [t for t in tokens if t]
+    header = tokens[0]
+    if not header[0].endswith("OFF"):
+        raise MeshError(f"{path}: not an OFF file (header {header[0]!r})")
+    counts = header[1:] if len(header) > 1 else tokens.pop(1)
+    n_vertices, n_faces = int(counts[0]), int(counts[1])
+    body = tokens[1:]
+    if len(body) < n_vertices + n_faces:
+        raise MeshError(f"{path}: header announces {n_vertices} vertices and {n_faces} faces, file is shorter")
+    vertices = np.asarray([[float(x) for x in row[:3]] for row in body[:n_vertices]], dtype=np.float64)
+    faces = []
+    for row in body[n_vertices : n_vertices + n_faces]:
+        k = int(row[0])
+        corners = [int(x) for x in row[1 : 1 + k]]
+        faces.extend([corners[0], corners[i], corners[i + 1]] for i in range(1, k - 1))
+    return vertices.reshape(-1, 3), np.asarray(faces, dtype=np.int64).reshape(-1, 3)

@@ -1,0 +1,42 @@
+"""Small helpers to build torch sparse CSR matrices from (row, col, value) triplets."""
+import torch
+
+
+def csr_from_triplets(rows, cols, values, shape):
+    """Sum duplicate (row, col) entries and return a ``torch.sparse_csr`` tensor of ``shape``.
+
+    ``values`` may require grad; the result is differentiable with respect to it.
+    """
+    coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape, check_invariants=False).coalesce()
+    return coo.to_sparse_csr()
+
+
+def block_diagonal_csr(blocks):
+    """(m, r, c) dense blocks → sparse CSR of shape (m·r, m·c), block i at rows i·r…, cols i·c…."""
+    m, r, c = blocks.shape
+    block = torch.arange(m, device=blocks.device).view(m, 1, 1)
+    cols = (block * c + torch.arange(c, device=blocks.device).view(1, 1, c)).expand(m, r, c)
+    crow = torch.arange(0, m * r * c + 1, c, device=blocks.device)
+    return torch.sparse_csr_tensor(crow, cols.reshape(-1), blocks.reshape(-1), (m * r, m * c), check_invariants=False)
+
+
+def diagonal_csr(diagonal):
+    """(n,) → sparse CSR n×n diagonal matrix."""
+    n = diagonal.shape[0]
+    index = torch.arange(n + 1, device=diagonal.device)
+    return torch.sparse_csr_tensor(index, index[:-1], diagonal, (n, n), check_invariants=False)
+
+
+def face_corner_csr(faces, values, n_vertices, *, transpose=False):
+    """Assemble per-face, per-corner 3-vectors into a 3|F|×|V| sparse CSR matrix.
+
+    ``values[f, a, c]`` goes to row 3f + c (face-major) and column ``faces[f, a]``;
+    with ``transpose=True`` the |V|×3|F| transpose is built instead.
+    """
+    n_faces = faces.shape[0]
+    face_rows = 3 * torch.arange(n_faces, device=faces.device).view(-1, 1, 1) + torch.arange(3, device=faces.device).view(1, 1, 3)
+    face_rows = face_rows.expand(n_faces, 3, 3).reshape(-1)
+    vertex_cols = faces.view(n_faces, 3, 1).expand(n_faces, 3, 3).reshape(-1)
+    if transpose:
+        return csr_from_triplets(vertex_cols, face_rows, values.reshape(-1), (n_vertices, 3 * n_faces))
+    return csr_from_triplets(face_rows, vertex_cols, values.reshape(-1), (3 * n_faces, n_vertices))

@@ -1,0 +1,22 @@
+"""Area-weighted face → vertex averaging I_FV ∈ R^{|V|×|F|}.
+
+I_FV(i, f) = A_F(f) / (3 A_V(i)) for f ∋ i, else 0: each row sums to 1, so a
+constant face function maps to the same constant (rows of unreferenced vertices
+are empty).
+"""
+import torch
+
+from ._sparse import csr_from_triplets
+
+
+def face_to_vertex_weights(mesh):
+    """(|F|, 3): I_FV(f_a, f) for each face f and corner a."""
+    return mesh.face_areas.view(-1, 1) / (3.0 * mesh.vertex_areas[mesh.faces])
+
+
+def face_to_vertex(mesh):
+    """I_FV, sparse CSR |V|×|F|."""
+    faces_of_corners = torch.arange(mesh.n_faces, device=mesh.device).repeat_interleave(3)
+    return csr_from_triplets(
+        mesh.faces.reshape(-1), faces_of_corners, face_to_vertex_weights(mesh).reshape(-1), (mesh.n_vertices, mesh.n_faces)
+    )

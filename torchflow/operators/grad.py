@@ -1,0 +1,44 @@
+"""Gradient of piecewise-linear vertex functions: grad ∈ R^{3|F|×|V|}.
+
+On face f = (i, j, k) with unit normal N_f and area A_f the hat function of corner a
+has the constant gradient
+
+    ∇φ_a = (N_f × e_a) / (2 A_f),   e_a = x_{a+2} − x_{a+1}  (edge opposite a, CCW),
+
+so (grad u)_f = Σ_a u(f_a) ∇φ_a.  **Row layout: face-major**, row 3f + c holds
+coordinate c (x, y, z) of the gradient on face f, so ``(grad @ u).view(|F|, 3)`` is
+the per-face gradient and a face field v of shape (|F|, 3) matches ``v.reshape(-1)``.
+(libigl and gpytoolbox stack coordinate blocks instead: [all x; all y; all z].)
+"""
+import torch
+
+from ._sparse import face_corner_csr
+
+
+def rotated_edges(vertices, faces):
+    """(|F|, 3, 3): N_f × e_a for each face f and corner a (e_a the edge opposite a).
+
+    Its length is |e_a|; it points into the triangle, towards corner a.
+    """
+    corners = vertices[faces]
+    opposite = corners[:, [2, 0, 1]] - corners[:, [1, 2, 0]]
+    cross = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals = cross / torch.linalg.vector_norm(cross, dim=1, keepdim=True)
+    return torch.linalg.cross(normals.unsqueeze(1).expand_as(opposite), opposite, dim=2)
+
+
+def hat_gradients(vertices, faces):
+    """(|F|, 3, 3): ∇φ_a on face f, indexed [f, a, coordinate].
+
+    Differentiable with respect to ``vertices``.
+    """
+    corners = vertices[faces]
+    double_area = torch.linalg.vector_norm(
+        torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), dim=1
+    )
+    return rotated_edges(vertices, faces) / double_area.view(-1, 1, 1)
+
+
+def grad(mesh):
+    """Gradient operator, sparse CSR of shape (3|F|, |V|), face-major rows (3f + c)."""
+    return face_corner_csr(mesh.faces, hat_gradients(mesh.vertices, mesh.faces), mesh.n_vertices)
