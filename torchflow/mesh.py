@@ -243,17 +243,17 @@ class TriMesh:
     @cached_property
     def face_adjacency(self):
         """(P, 2) long: pairs of faces that share an edge."""
-        return topology.face_adjacency(self.faces)
+        return topology.face_adjacency(self.faces, topology=self._edge_topology)
 
     @cached_property
     def boundary_edges(self):
         """(B, 2) long: edges used by one face only, oriented as in that face."""
-        return topology.boundary_edges(self.faces)
+        return topology.boundary_edges(self.faces, topology=self._edge_topology)
 
     @cached_property
     def boundary_loops(self):
         """list of 1-D long tensors: the boundary loops' vertices in order."""
-        return topology.boundary_loops(self.faces)
+        return topology.boundary_loops(self.faces, topology=self._edge_topology)
 
     @property
     def is_closed(self) -> bool:
@@ -263,11 +263,11 @@ class TriMesh:
     @cached_property
     def euler_characteristic(self) -> int:
         """χ = V_referenced − E + F."""
-        return topology.euler_characteristic(self.faces, self.n_vertices)
+        return topology.euler_characteristic(self.faces, self.n_vertices, topology=self._edge_topology)
 
     @cached_property
     def _components(self):
-        return topology.connected_components(self.faces, self.n_vertices)
+        return topology.connected_components(self.faces, self.n_vertices, topology=self._edge_topology)
 
     @property
     def n_components(self) -> int:

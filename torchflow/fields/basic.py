@@ -1,0 +1,85 @@
+"""Face vector fields: one tangent 3-vector per face, shape (|F|, 3).
+
+Builders (gradient of a vertex function, rotation by J, projection, averaging vertex
+vectors, sampling a function at the centroids), the face-wise norm and the thesis's
+normalization (eq. 5.3): v / β with β = (1/A_M) Σ_f |v_f| A_F(f), so the area-weighted
+mean norm becomes 1.
+"""
+import torch
+
+from ..operators import grad
+
+
+def _check_vertex_function(mesh, f):
+    if not isinstance(f, torch.Tensor) or f.shape != (mesh.n_vertices,):
+        shape = tuple(f.shape) if isinstance(f, torch.Tensor) else type(f).__name__
+        raise ValueError(f"f must be a tensor of shape (|V|,) = ({mesh.n_vertices},), got {shape}")
+
+
+def _check_face_vectors(mesh, v, name="v"):
+    if not isinstance(v, torch.Tensor) or v.shape != (mesh.n_faces, 3):
+        shape = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
+        raise ValueError(f"{name} must be a tensor of shape (|F|, 3) = ({mesh.n_faces}, 3), got {shape}")
+
+
+def gradient(mesh, f):
+    """grad f: (|V|,) vertex function → (|F|, 3) tangent field (constant per face)."""
+    _check_vertex_function(mesh, f)
+    return (grad(mesh) @ f.to(mesh.dtype)).view(-1, 3)
+
+
+def rotate(mesh, v):
+    """J v = N × v per face: (|F|, 3) → (|F|, 3), a quarter turn in each tangent plane."""
+    _check_face_vectors(mesh, v)
+    return torch.linalg.cross(mesh.face_normals, v, dim=1)
+
+
+def project(mesh, v):
+    """Remove the normal component of each face vector: v − ⟨v, N⟩ N, (|F|, 3)."""
+    _check_face_vectors(mesh, v)
+    normals = mesh.face_normals
+    return v - (v * normals).sum(1, keepdim=True) * normals
+
+
+def from_vertex_vectors(mesh, w):
+    """(|V|, 3) vertex vectors → (|F|, 3): the mean of each face's corners, projected."""
+    if not isinstance(w, torch.Tensor) or w.shape != (mesh.n_vertices, 3):
+        shape = tuple(w.shape) if isinstance(w, torch.Tensor) else type(w).__name__
+        raise ValueError(f"w must be a tensor of shape (|V|, 3) = ({mesh.n_vertices}, 3), got {shape}")
+    return project(mesh, w.to(mesh.dtype)[mesh.faces].mean(1))
+
+
+def from_function(mesh, function):
+    """A field from ``function(centroids) -> vectors``, (|F|, 3) → (|F|, 3), projected."""
+    values = function(mesh.face_centroids)
+    if not isinstance(values, torch.Tensor):
+        values = torch.as_tensor(values, dtype=mesh.dtype, device=mesh.device)
+    return project(mesh, values.to(mesh.dtype))
+
+
+def norm(mesh, v):
+    """|v_f| per face, (|F|,)."""
+    _check_face_vectors(mesh, v)
+    return torch.linalg.vector_norm(v, dim=1)
+
+
+def normalize(mesh, v, *, faces=None):
+    """Scale v so that its area-weighted mean norm is 1; returns ``(v / β, β)``.
+
+    Parameters
+    ----------
+    v : (|F|, 3) tensor
+    faces : (|F|,) bool tensor, optional
+        Normalize on a region only: β is the mean over those faces (the locality
+        experiment normalizes v_in and v_out each on its own region).
+
+    Returns
+    -------
+    (|F|, 3) tensor, and β as a 0-d tensor (differentiable).
+    """
+    _check_face_vectors(mesh, v)
+    weights = mesh.face_areas if faces is None else mesh.face_areas * faces.to(mesh.dtype)
+    beta = (norm(mesh, v) * weights).sum() / weights.sum()
+    if not bool(beta > 0):
+        raise ValueError("cannot normalize a zero field (its mean norm is 0)")
+    return v / beta, beta
