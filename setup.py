@@ -1,5 +1,8 @@
 from setuptools import find_packages, setup
 
+# VTK 9.4+ picks EGL or OSMesa at run time, so pyvista renders off-screen without X.
+VIZ = ["matplotlib>=3.5", "pyvista>=0.43", "vtk>=9.4"]
+
 setup(
     name="torchflow",
     version="0.1.0",
@@ -16,10 +19,12 @@ setup(
         "torchdiffeq>=0.2.3",
         "trimesh>=4.0",
         "tqdm>=4.60",
+        # trimesh's closest-point queries (distance to the surface) need an R-tree.
+        "rtree>=1.0",
     ],
     extras_require={
-        "dev": ["pytest>=7", "matplotlib>=3.5", "rtree>=1.0"],
-        "viz": ["matplotlib>=3.5", "pyvista>=0.40"],
+        "viz": VIZ,
+        "dev": VIZ + ["pytest>=7"],
     },
     entry_points={"console_scripts": ["torchflow=torchflow.cli:main"]},
 )

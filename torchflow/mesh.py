@@ -227,33 +227,34 @@ class TriMesh:
 
     # ------------------------------------------------------------------ topology
     @cached_property
-    def _edge_topology(self):
+    def edge_topology(self):
+        """The edge tables (:class:`torchflow.topology.EdgeTopology`): edges, face edges, counts."""
         return topology.edge_topology(self.faces)
 
     @property
     def edges(self):
         """(|E|, 2) long: unique undirected edges, ``edges[:, 0] < edges[:, 1]``."""
-        return self._edge_topology.edges
+        return self.edge_topology.edges
 
     @property
     def face_edges(self):
         """(|F|, 3) long: edge index of the half-edge ``faces[f, a] → faces[f, (a+1) % 3]``."""
-        return self._edge_topology.face_edges
+        return self.edge_topology.face_edges
 
     @cached_property
     def face_adjacency(self):
         """(P, 2) long: pairs of faces that share an edge."""
-        return topology.face_adjacency(self.faces, topology=self._edge_topology)
+        return topology.face_adjacency(self.faces, topology=self.edge_topology)
 
     @cached_property
     def boundary_edges(self):
         """(B, 2) long: edges used by one face only, oriented as in that face."""
-        return topology.boundary_edges(self.faces, topology=self._edge_topology)
+        return topology.boundary_edges(self.faces, topology=self.edge_topology)
 
     @cached_property
     def boundary_loops(self):
         """list of 1-D long tensors: the boundary loops' vertices in order."""
-        return topology.boundary_loops(self.faces, topology=self._edge_topology)
+        return topology.boundary_loops(self.faces, topology=self.edge_topology)
 
     @property
     def is_closed(self) -> bool:
@@ -263,11 +264,11 @@ class TriMesh:
     @cached_property
     def euler_characteristic(self) -> int:
         """χ = V_referenced − E + F."""
-        return topology.euler_characteristic(self.faces, self.n_vertices, topology=self._edge_topology)
+        return topology.euler_characteristic(self.faces, self.n_vertices, topology=self.edge_topology)
 
     @cached_property
     def _components(self):
-        return topology.connected_components(self.faces, self.n_vertices, topology=self._edge_topology)
+        return topology.connected_components(self.faces, self.n_vertices, topology=self.edge_topology)
 
     @property
     def n_components(self) -> int:

@@ -49,7 +49,12 @@ def laplace_beltrami_eigenpairs(mesh, k):
         M = scipy.sparse.diags(mass[used])
         # Shift slightly below 0 so the factorisation of L − σM is non-singular.
         sigma = -1e-8 * float(L.diagonal().max() / mass.max())
-        values, used_vectors = scipy.sparse.linalg.eigsh(L, k=k + 1, M=M, sigma=sigma, which="LM")
+        # A fixed start vector makes the result reproducible (ARPACK starts at random).
+        start = np.random.default_rng(0).uniform(-1.0, 1.0, size=used.size)
+        values, used_vectors = scipy.sparse.linalg.eigsh(L, k=k + 1, M=M, sigma=sigma, which="LM", v0=start)
+        # Eigenvectors are defined up to sign: make each one's largest entry positive.
+        largest = np.abs(used_vectors).argmax(0)
+        used_vectors *= np.sign(used_vectors[largest, np.arange(k + 1)])
         vectors = np.zeros((mesh.n_vertices, k + 1))
         vectors[used] = used_vectors
         order = np.argsort(values)
@@ -59,6 +64,17 @@ def laplace_beltrami_eigenpairs(mesh, k):
         )
         _EIGEN_CACHE[mesh] = cached
     return cached[0][: k + 1], cached[1][:, : k + 1]
+
+
+def eigenfunction_gradients(mesh, k):
+    """(|F|, 3, k): grad φ_1 … grad φ_k, the gradients of the first k non-constant eigenfunctions."""
+    _, vectors = laplace_beltrami_eigenpairs(mesh, k)
+    return (grad(mesh) @ vectors[:, 1:]).view(mesh.n_faces, 3, k)
+
+
+def combine_eigenfunction_gradients(gradients, normals, alpha, beta):
+    """Σ_k α_k grad φ_k + β_k N × grad φ_k: (|F|, 3, k), (|F|, 3), (k,), (k,) → (|F|, 3)."""
+    return gradients @ alpha + torch.linalg.cross(normals, gradients @ beta, dim=1)
 
 
 def lb_field(mesh, alpha, beta, *, normalized=True):
@@ -76,11 +92,8 @@ def lb_field(mesh, alpha, beta, *, normalized=True):
     """
     if alpha.shape != beta.shape or alpha.ndim != 1:
         raise ValueError(f"alpha and beta must be 1-D of one length, got {tuple(alpha.shape)} and {tuple(beta.shape)}")
-    _, vectors = laplace_beltrami_eigenpairs(mesh, alpha.shape[0])
-    gradients = (grad(mesh) @ vectors[:, 1:]).view(mesh.n_faces, 3, -1)
-    potential = gradients @ alpha.to(mesh.dtype)
-    stream = gradients @ beta.to(mesh.dtype)
-    v = potential + torch.linalg.cross(mesh.face_normals, stream, dim=1)
+    gradients = eigenfunction_gradients(mesh, alpha.shape[0])
+    v = combine_eigenfunction_gradients(gradients, mesh.face_normals, alpha.to(mesh.dtype), beta.to(mesh.dtype))
     return normalize(mesh, v)[0] if normalized else v
 
 

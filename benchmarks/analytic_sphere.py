@@ -1,0 +1,115 @@
+"""The thesis's analytic validation (Fig. 6.2) and the end-to-end speed on icospheres.
+
+Unit icospheres |V| = 642 … 163842, v = β grad Z and v = β J grad Z (normalized),
+t = 0.2 r_M, 30 equally spaced samples; error of every sample against the exact flow
+in units of r_M. Writes the E(e_th) curves (percentage of vertices whose max sample
+error is below e_th) as a PNG and a markdown table, and times the whole computation
+(build D_v + exponential) next to scipy's expm_multiply on the same operator and grid.
+
+    python benchmarks/analytic_sphere.py                 # levels 3..7, PNG in benchmarks/out
+    python benchmarks/analytic_sphere.py --levels 3 4 --repeats 1
+"""
+import argparse
+import platform
+import statistics
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from torchflow import CovariantDerivative, fields, flowlines, meshes  # noqa: E402
+from torchflow.metrics import error_curve, sample_errors  # noqa: E402
+from torchflow.viz.plots import plot_error_curves  # noqa: E402
+
+THRESHOLDS = np.logspace(-5, -1.5, 60)
+CASES = {"grad Z": fields.sphere.height_gradient, "J grad Z": fields.sphere.height_rotation}
+
+
+def median_time(function, repeats):
+    times, result = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = function()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), result
+
+
+def run_level(level, repeats, n_samples=30):
+    mesh = meshes.icosphere(level)
+    t = 0.2 * mesh.characteristic_length
+    row = {"n_vertices": mesh.n_vertices}
+    curves = {}
+    for name, make in CASES.items():
+        case = make(mesh)
+        # End to end: a fresh D_v builder (pattern included) and the exponential.
+        seconds, result = median_time(
+            lambda: flowlines(mesh, case.field, t, n_samples, operator=CovariantDerivative(mesh)), repeats
+        )
+        exact = case.exact_flow(mesh.vertices, result.times)
+        worst = sample_errors(result.points, exact, mesh.characteristic_length).max(0).values
+        row[name] = {"max": float(worst.max()), "seconds": seconds, "matvecs": result.info.matvecs}
+        curves[f"{name}, {mesh.n_vertices} vertices"] = (THRESHOLDS, error_curve(worst, THRESHOLDS).numpy())
+        if name == "grad Z":
+            D = CovariantDerivative(mesh)(case.field)
+            D_scipy = scipy.sparse.csr_matrix(
+                (D.values().numpy(), D.col_indices().numpy(), D.crow_indices().numpy()), shape=D.shape
+            )
+            X = mesh.vertices.numpy()
+            scipy_seconds, reference = median_time(
+                lambda: scipy.sparse.linalg.expm_multiply(D_scipy, X, start=0.0, stop=t, num=n_samples, endpoint=True),
+                repeats,
+            )
+            row["scipy_seconds"] = scipy_seconds
+            row["vs_scipy"] = float(np.abs(result.points.numpy() - reference).max()) / mesh.characteristic_length
+    return row, curves
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--levels", type=int, nargs="+", default=[3, 4, 5, 6, 7])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows, curves = [], {}
+    for level in args.levels:
+        row, level_curves = run_level(level, args.repeats)
+        rows.append(row)
+        curves.update(level_curves)
+        print(f"|V| = {row['n_vertices']} done", file=sys.stderr)
+    png = args.out / "analytic_sphere.png"
+    plot_error_curves(curves, png, title="unit sphere, t = 0.2 r_M, n = 30")
+    lines = [
+        f"{date.today()}, torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}, float64, "
+        f"median of {args.repeats}; plot: {png.name}",
+        "",
+        "| |V| | max error β grad Z | max error β J grad Z | torchflow, grad Z (s) | products | scipy expm_multiply (s) | scipy / torchflow | torchflow vs scipy (r_M) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        g, j = r["grad Z"], r["J grad Z"]
+        lines.append(
+            f"| {r['n_vertices']} | {g['max']:.2e} | {j['max']:.2e} | {g['seconds']:.3f} | {g['matvecs']} | "
+            f"{r['scipy_seconds']:.3f} | {r['scipy_seconds'] / g['seconds']:.1f}× | {r['vs_scipy']:.1e} |"
+        )
+    lines += ["", "E(e_th), percentage of vertices with max error below e_th:", ""]
+    probes = [1e-4, 3e-4, 1e-3, 3e-3]
+    lines.append("| case | " + " | ".join(f"e_th = {p:g}" for p in probes) + " |")
+    lines.append("|---|" + "---|" * len(probes))
+    for label, (thresholds, percentages) in curves.items():
+        values = np.interp(np.log(probes), np.log(thresholds), percentages)
+        lines.append(f"| {label} | " + " | ".join(f"{v:.1f}%" for v in values) + " |")
+    table = "\n".join(lines)
+    (args.out / "analytic_sphere.md").write_text(table + "\n")
+    print(table)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""The command line end to end on small meshes: exit codes, files written, error lines."""
+import numpy as np
+import pytest
+
+from helpers import shared_mesh_path
+from torchflow.cli import main
+
+
+def read_png(path):
+    import matplotlib.image
+
+    return matplotlib.image.imread(str(path))
+
+
+def assert_not_blank(path):
+    image = read_png(path)
+    assert image.ndim == 3 and image.shape[0] >= 100
+    background = image[0, 0]
+    differing = np.abs(image[..., :3] - background[:3]).sum(-1) > 0.05
+    assert differing.mean() > 0.05
+
+
+def test_demo_writes_a_picture_and_a_summary(tmp_path, capsys):
+    out = tmp_path / "demo.png"
+    saved = tmp_path / "lines.npz"
+    assert main(["demo", "--subdivisions", "2", "--k", "10", "--out", str(out), "--save", str(saved), "--quiet"]) == 0
+    summary = capsys.readouterr().out
+    assert "162 vertices, 320 faces" in summary
+    assert "products with D_v" in summary and "escaped flowlines: 0" in summary
+    assert_not_blank(out)
+    assert np.load(saved)["points"].shape == (30, 162, 3)
+
+
+def test_flow_on_a_mesh_file(tmp_path, capsys):
+    mesh = shared_mesh_path("bunny.obj")
+    out = tmp_path / "bunny.png"
+    lines = tmp_path / "lines.ply"
+    assert main(["flow", str(mesh), "--field", "rot-z", "--t", "0.05", "--n", "5", "--out", str(out), "--save", str(lines), "--quiet"]) == 0
+    summary = capsys.readouterr().out
+    assert "bunny.obj: 3301 vertices" in summary and "5 samples" in summary
+    assert_not_blank(out)
+    assert lines.read_bytes().startswith(b"ply")
+
+
+def test_flow_with_a_field_file(tmp_path, capsys):
+    from torchflow import meshes
+
+    mesh = meshes.icosphere(1)
+    path = tmp_path / "sphere.obj"
+    mesh.to_trimesh().export(path)
+    field = np.random.default_rng(0).normal(size=(mesh.n_faces, 3))
+    np.save(tmp_path / "v.npy", field)
+    assert main(["flow", str(path), "--field", str(tmp_path / "v.npy"), "--n", "3", "--out", str(tmp_path / "p.png"), "--quiet"]) == 0
+    np.save(tmp_path / "bad.npy", field[:-1])
+    assert main(["flow", str(path), "--field", str(tmp_path / "bad.npy"), "--quiet"]) == 2
+    assert f"a field must have shape (|F|, 3) = ({mesh.n_faces}, 3)" in capsys.readouterr().err
+
+
+def test_info_reports_defects_in_plain_words(capsys):
+    assert main(["info", str(shared_mesh_path("cow.obj"))]) == 0
+    report = capsys.readouterr().out
+    assert "2903 vertices, 5804 faces" in report and "1 pinch vertex" in report
+
+
+def write_obj(path, text):
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    "command, content, message",
+    [
+        ("flow", None, "mesh file not found"),
+        ("info", None, "mesh file not found"),
+        ("flow", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n", "out of range"),
+        ("flow", "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n", "zero-area"),
+        ("flow", "v 0 0 zero\n", "cannot read"),
+        ("info", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "out of range"),
+    ],
+)
+def test_errors_are_one_line_with_status_2(tmp_path, capsys, command, content, message):
+    path = tmp_path / "mesh.obj"
+    if content is not None:
+        write_obj(path, content)
+    assert main([command, str(path), "--quiet"] if command == "flow" else [command, str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"torchflow {command}: error:")
+    assert message in err
+
+
+def test_bad_options_exit_with_usage(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["demo", "--method", "euler"])
+    assert exit_info.value.code == 2
+    assert "invalid choice: 'euler'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["demo", "--n", "0"])
+    assert "must be positive" in capsys.readouterr().err
+
+
+def test_every_command_has_help(capsys):
+    for command in (["--help"], ["demo", "--help"], ["flow", "--help"], ["info", "--help"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main(command)
+        assert exit_info.value.code == 0
+    assert "MESH" in capsys.readouterr().out

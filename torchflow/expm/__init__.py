@@ -1,0 +1,96 @@
+r"""exp(tA) · B on a time grid: ``expm_multiply`` and its method registry.
+
+    X(t_i) = exp(t_i A) B,   i.e. the solution of dX/dt = A X, X(0) = B, at every t_i,
+
+for sparse (CSR/COO), dense or matrix-free A of size n × n and B of shape (n,) or (n, k).
+
+``METHODS`` maps names to solvers, like torchdiffeq's ``SOLVERS``:
+
+* ``"krylov"`` (default): adaptive Arnoldi steps with dense output (:mod:`.krylov`);
+* ``"taylor"``: truncated Taylor series after Al-Mohy & Higham (:mod:`.taylor`);
+* ``"ode"``: torchdiffeq ``odeint`` on dX/dt = A X, the independent cross-check (:mod:`.ode`);
+* ``"dense"``: ``torch.linalg.matrix_exp``, small n only (:mod:`.dense`).
+"""
+from ._checks import default_tol, make_problem
+from .dense import MAX_DENSE_SIZE, expm_multiply_dense
+from .info import ExpmInfo
+from .krylov import expm_multiply_krylov
+from .ode import expm_multiply_ode
+from .taylor import expm_multiply_taylor
+
+METHODS = {
+    "krylov": expm_multiply_krylov,
+    "taylor": expm_multiply_taylor,
+    "ode": expm_multiply_ode,
+    "dense": expm_multiply_dense,
+}
+
+
+def expm_multiply(A, B, t, *, method="krylov", tol=None, return_info=False, **options):
+    r"""X(t_i) = exp(t_i A) B for a time or a grid of times.
+
+    Parameters
+    ----------
+    A : (n, n) torch sparse CSR or COO tensor, dense tensor, or linear operator
+        A matrix-free operator is any object with ``.shape`` and ``matmul(X)`` (or ``@``)
+        accepting (n, k) tensors; COO is converted to CSR once.
+    B : (n,) or (n, k) tensor
+        Same dtype (float32 or float64) and device as A. The k columns are advanced
+        together: one product with A per step serves all of them.
+    t : float or 1-D sequence/tensor of times
+        Any strictly monotone grid, increasing or decreasing, negative times allowed,
+        not necessarily containing 0. A tensor must have A's dtype and device. The grid
+        is walked outward from t = 0 (positive times ascending, negative times
+        descending), so no time is passed twice.
+    method : {"krylov", "taylor", "ode", "dense"}
+        See :data:`METHODS`.
+    tol : float, optional
+        Relative accuracy target of every output, per column c:
+
+            ‖X̃_c(t_i) − X_c(t_i)‖₂ ≤ tol · max_s ‖X_c(s)‖₂,
+
+        the maximum over s between 0 and t_i (for norm-preserving or contractive A this
+        is ‖B_c‖; it is sampled at the steps and outputs). Default 1e-8 for float64 and
+        1e-5 for float32. The bound is exact for ``"krylov"`` and ``"taylor"`` up to the
+        growth factor max ‖exp(sA)‖ that propagates earlier errors (≤ 1 for contractive
+        or skew A; larger for strongly non-normal A with a hump, where the error may
+        exceed tol by that factor). ``"ode"`` maps tol to rtol = tol/100 and
+        atol = rtol·max|B| for its local error control.
+    return_info : bool
+        Also return an :class:`ExpmInfo` with the work done and the error estimate.
+    **options
+        Passed to the method: ``"krylov"``: ``m_max``, ``orth`` ("auto" | "full" |
+        "incomplete"), ``orth_window``, ``check_every``; ``"taylor"``: ``max_degree``;
+        ``"ode"``: ``ode_method`` (default "dopri5"), ``rtol``, ``atol``, ``ode_options``;
+        ``"dense"``: ``max_size``.
+
+    Returns
+    -------
+    X : tensor
+        (len(t), n, k) for a 1-D t and 2-D B, (len(t), n) for a 1-D t and 1-D B,
+        (n, k) / (n,) for a scalar t.
+    info : ExpmInfo
+        Only with ``return_info=True``. For ``"krylov"`` the reported
+        ``error_estimate`` bounded the measured error on every case of the test suite
+        (tests/test_expm.py); for strongly non-normal A it may be short by the factor
+        max ‖exp(sA)‖ above.
+
+    Raises
+    ------
+    ValueError
+        Unknown method; non-square A; B not (n,) / (n, k); t not scalar/1-D or not
+        strictly monotone; NaN or inf in A, B or t; devices differ; n too large for
+        ``"dense"``.
+    TypeError
+        Unsupported type of A or B; integer or other unsupported dtypes; dtypes differ.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
+    problem = make_problem(A, B, t)
+    tolerance = default_tol(problem.dtype, tol)
+    result, info = METHODS[method](problem, tolerance, **options)
+    result = problem.shape_result(result)
+    return (result, info) if return_info else result
+
+
+__all__ = ["METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "expm_multiply"]

@@ -1,0 +1,253 @@
+"""Validation of (A, B, t) and the common problem description every method solves.
+
+Every method receives a :class:`Problem`: ``A`` wrapped as a counting :class:`Operator`,
+``B`` as an (n, k) matrix, and the time grid split into at most two *sweeps* that start
+at t = 0 and move outward (one over the positive times, one over the negative ones), so
+that no method ever integrates through a requested time twice or starts anywhere but
+at the known value X(0) = B.
+"""
+import math
+from dataclasses import dataclass
+from typing import List, Optional
+
+import torch
+
+SUPPORTED_DTYPES = (torch.float32, torch.float64)
+
+
+class Operator:
+    """``A`` as a linear operator that counts its products.
+
+    One call of :meth:`matmul` with an (n, k) matrix is one product, whatever k is.
+
+    Parameters
+    ----------
+    A : torch sparse CSR / COO tensor, dense tensor, or object with ``shape`` and ``matmul``/``@``
+        COO input is converted to CSR once here.
+    """
+
+    def __init__(self, A):
+        if isinstance(A, torch.Tensor):
+            if A.layout == torch.sparse_coo:
+                A = A.coalesce().to_sparse_csr()
+                self.kind = "sparse"
+            elif A.layout == torch.sparse_csr:
+                self.kind = "sparse"
+            elif A.layout == torch.strided:
+                self.kind = "dense"
+            else:
+                raise TypeError(f"A has unsupported sparse layout {A.layout}; use CSR, COO or a dense tensor")
+        elif type(A).__module__.startswith("numpy"):
+            raise TypeError(
+                "A must be a torch tensor (dense, sparse CSR or COO) or a linear operator; got a numpy "
+                "array: convert it with torch.as_tensor"
+            )
+        elif hasattr(A, "shape") and (hasattr(A, "matmul") or hasattr(A, "__matmul__")):
+            self.kind = "operator"
+        else:
+            raise TypeError(
+                "A must be a torch tensor (dense, sparse CSR or COO) or a linear operator with "
+                f"`.shape` and `matmul(X)` / `@`; got {type(A).__name__}"
+            )
+        shape = tuple(A.shape)
+        if len(shape) != 2:
+            raise ValueError(f"A must be 2-D, got shape {shape}")
+        if shape[0] != shape[1]:
+            raise ValueError(f"A must be square, got shape {shape}")
+        self.A = A
+        self.n = shape[0]
+        self.dtype = getattr(A, "dtype", None)
+        self.device = getattr(A, "device", None)
+        self.matvecs = 0
+
+    def matmul(self, X):
+        """A @ X for X of shape (n, k); counts one product."""
+        self.matvecs += 1
+        if self.kind == "operator" and hasattr(self.A, "matmul"):
+            return self.A.matmul(X)
+        return self.A @ X
+
+    def values(self):
+        """The stored entries (for finiteness checks), or None for a matrix-free operator."""
+        if self.kind == "sparse":
+            return self.A.values()
+        if self.kind == "dense":
+            return self.A
+        return None
+
+    def _coordinates(self):
+        """(rows, cols, values) of the stored entries of a sparse CSR A."""
+        crow = self.A.crow_indices()
+        rows = torch.repeat_interleave(torch.arange(self.n, device=crow.device), crow[1:] - crow[:-1])
+        return rows, self.A.col_indices(), self.A.values()
+
+    def trace(self):
+        """tr(A) as a 0-d tensor, or None for a matrix-free operator."""
+        if self.kind == "dense":
+            return torch.diagonal(self.A).sum()
+        if self.kind == "sparse":
+            rows, cols, values = self._coordinates()
+            return torch.where(rows == cols, values, torch.zeros_like(values)).sum()
+        return None
+
+    def shifted_norm1(self, shift):
+        """‖A − shift·I‖₁ (max column sum of |entries|) as a 0-d tensor, None if matrix-free."""
+        if self.kind == "dense":
+            eye = torch.eye(self.n, dtype=self.A.dtype, device=self.A.device)
+            return (self.A - shift * eye).abs().sum(0).max()
+        if self.kind == "sparse":
+            rows, cols, values = self._coordinates()
+            on_diagonal = rows == cols
+            shifted = torch.where(on_diagonal, values - shift, values).abs()
+            column_sums = torch.zeros(self.n, dtype=values.dtype, device=values.device)
+            column_sums.index_add_(0, cols, shifted)
+            # Columns without a stored diagonal entry still carry |shift| on it.
+            has_diagonal = torch.zeros(self.n, dtype=torch.bool, device=values.device)
+            has_diagonal[cols[on_diagonal]] = True
+            column_sums = column_sums + torch.where(has_diagonal, 0.0, abs(float(shift)))
+            return column_sums.max() if self.n else column_sums.new_zeros(())
+        return None
+
+    def to_dense(self):
+        """A as a dense (n, n) tensor (a matrix-free operator is applied to the identity)."""
+        if self.kind == "dense":
+            return self.A
+        if self.kind == "sparse":
+            return self.A.to_dense()
+        return self.matmul(torch.eye(self.n, dtype=self.dtype, device=self.device))
+
+
+@dataclass
+class Sweep:
+    """Times on one side of t = 0, ordered by distance from 0.
+
+    ``sign`` is +1 or −1, ``times`` the absolute values |t_i| (increasing, all > 0) as
+    Python floats, ``indices`` the positions of those times in the caller's grid.
+    """
+
+    sign: float
+    times: List[float]
+    indices: List[int]
+
+
+@dataclass
+class Problem:
+    """A validated call: the operator, B as (n, k), the grid and how to shape the result."""
+
+    operator: Operator
+    B: torch.Tensor
+    times: List[float]
+    sweeps: List[Sweep]
+    zero_indices: List[int]
+    scalar_time: bool
+    vector_B: bool
+
+    @property
+    def dtype(self):
+        return self.B.dtype
+
+    def new_result(self):
+        """(len(t), n, k) output buffer with X(0) = B already written where t_i = 0."""
+        result = torch.empty((len(self.times),) + tuple(self.B.shape), dtype=self.B.dtype, device=self.B.device)
+        for i in self.zero_indices:
+            result[i] = self.B
+        return result
+
+    def shape_result(self, result):
+        """Drop the time axis for a scalar t and the column axis for a 1-D B."""
+        if self.vector_B:
+            result = result[..., 0]
+        if self.scalar_time:
+            result = result[0]
+        return result
+
+
+def _check_dtype(name, dtype):
+    if dtype not in SUPPORTED_DTYPES:
+        raise TypeError(f"{name} has dtype {dtype}; expm_multiply supports float32 and float64 only")
+
+
+def _check_finite(name, values):
+    if values is not None and values.numel() and not bool(torch.isfinite(values).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def _time_grid(t, dtype, device):
+    """Return (times as Python floats, scalar flag) after checking type, shape and order."""
+    if isinstance(t, bool):
+        raise TypeError("t must be a float or a 1-D sequence/tensor of times, got bool")
+    if isinstance(t, (int, float)):
+        return [float(t)], True
+    if isinstance(t, torch.Tensor):
+        if t.dtype.is_complex or not t.dtype.is_floating_point:
+            raise TypeError(f"t has dtype {t.dtype}; pass floating-point times ({dtype})")
+        if t.dtype != dtype:
+            raise TypeError(f"t has dtype {t.dtype} but A and B are {dtype}; convert t (t.to({dtype}))")
+        if t.device != device:
+            raise ValueError(f"t is on {t.device} but A and B are on {device}")
+        if t.ndim > 1:
+            raise ValueError(f"t must be a scalar or 1-D, got shape {tuple(t.shape)}")
+        scalar = t.ndim == 0
+        times = t.detach().reshape(-1).to("cpu", torch.float64).tolist()
+    else:
+        try:
+            times = [float(x) for x in t]
+        except (TypeError, ValueError) as error:
+            raise TypeError(f"t must be a float or a 1-D sequence/tensor of floats ({error})") from None
+        scalar = False
+    if not all(math.isfinite(x) for x in times):
+        raise ValueError("t contains NaN or inf")
+    steps = [b - a for a, b in zip(times[:-1], times[1:])]
+    if not (all(s > 0 for s in steps) or all(s < 0 for s in steps)):
+        raise ValueError("t must be strictly monotone (increasing or decreasing, no repeated times)")
+    return times, scalar
+
+
+def _sweeps(times):
+    """Split the grid into the sweeps from t = 0 outward, plus the indices where t = 0."""
+    sweeps = []
+    for sign in (1.0, -1.0):
+        side = sorted((abs(x), i) for i, x in enumerate(times) if x * sign > 0)
+        if side:
+            sweeps.append(Sweep(sign, [x for x, _ in side], [i for _, i in side]))
+    return sweeps, [i for i, x in enumerate(times) if x == 0]
+
+
+def make_problem(A, B, t):
+    """Validate the inputs of :func:`expm_multiply` and return a :class:`Problem`."""
+    operator = Operator(A)
+    if not isinstance(B, torch.Tensor):
+        raise TypeError(f"B must be a torch.Tensor, got {type(B).__name__}")
+    if B.layout != torch.strided:
+        raise TypeError(f"B must be a dense tensor, got layout {B.layout}")
+    _check_dtype("B", B.dtype)
+    if operator.dtype is not None:
+        _check_dtype("A", operator.dtype)
+        if operator.dtype != B.dtype:
+            raise TypeError(f"A has dtype {operator.dtype} but B has dtype {B.dtype}; convert one of them")
+    else:
+        operator.dtype = B.dtype
+    if operator.device is not None and torch.device(operator.device) != B.device:
+        raise ValueError(f"A is on {operator.device} but B is on {B.device}")
+    operator.device = B.device
+    if B.ndim not in (1, 2):
+        raise ValueError(f"B must be 1-D (n,) or 2-D (n, k), got shape {tuple(B.shape)}")
+    if B.shape[0] != operator.n:
+        raise ValueError(f"B has {B.shape[0]} rows but A is {operator.n} x {operator.n}")
+    _check_finite("A", operator.values())
+    _check_finite("B", B)
+    times, scalar = _time_grid(t, B.dtype, B.device)
+    sweeps, zero_indices = _sweeps(times)
+    vector_B = B.ndim == 1
+    matrix_B = B.unsqueeze(1) if vector_B else B
+    return Problem(operator, matrix_B, times, sweeps, zero_indices, scalar, vector_B)
+
+
+def default_tol(dtype, tol: Optional[float]):
+    """The documented per-dtype default, or a checked user value."""
+    if tol is None:
+        return 1e-8 if dtype == torch.float64 else 1e-5
+    tol = float(tol)
+    if not (tol > 0 and math.isfinite(tol)):
+        raise ValueError(f"tol must be a positive finite float, got {tol}")
+    return tol

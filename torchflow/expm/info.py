@@ -1,0 +1,45 @@
+"""What a call of :func:`torchflow.expm.expm_multiply` did, returned with ``return_info=True``."""
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+import torch
+
+
+@dataclass
+class ExpmInfo:
+    """Work and accuracy report of one ``expm_multiply`` call.
+
+    Attributes
+    ----------
+    method : str
+        Registry name of the method that ran.
+    tol : float
+        The relative tolerance that was targeted.
+    matvecs : int
+        Products with A; one product with all k columns of an (n, k) block counts once.
+    accepted_steps, rejected_steps : int or None
+        Time steps taken and step-size trials thrown away (Krylov rejections cost no
+        products: a rejected step is retried on the same basis with a smaller step).
+        None where the method does not expose them (adaptive torchdiffeq solvers).
+    krylov_sizes : list of int
+        Basis size of every accepted Krylov step (empty for other methods).
+    error_estimate : float or None
+        Largest estimated relative error over all output times and columns, in the sense
+        documented by :func:`~torchflow.expm.expm_multiply`; None where the method has
+        no estimate of its own (``"ode"``).
+    error_estimates : (len(t),) tensor or None
+        The same estimate per output time (largest over the columns).
+    orthogonalization : str or None
+        For ``"krylov"``: the Gram–Schmidt variant that produced the last step
+        (``"incomplete"`` or ``"full"``; ``orth="auto"`` starts incomplete and may switch).
+    """
+
+    method: str
+    tol: float
+    matvecs: int = 0
+    accepted_steps: Optional[int] = 0
+    rejected_steps: Optional[int] = 0
+    krylov_sizes: List[int] = field(default_factory=list)
+    error_estimate: Optional[float] = None
+    error_estimates: Optional[torch.Tensor] = None
+    orthogonalization: Optional[str] = None

@@ -1,0 +1,257 @@
+"""Flowlines from every vertex: X(s) = exp(s D_v) X on a grid of times.
+
+Row p of X(s) is the point reached at time s by the flowline that starts at vertex p
+(the flow of the coordinate functions, chapter 4 of the thesis). Seeds other than the
+vertices are not part of the method: to start elsewhere, refine the mesh there, or
+use :func:`torchflow.trace`.
+
+Flowlines are not constrained to the surface; on coarse or badly shaped meshes they
+drift off it, and on meshes with folded or very irregular triangles the flow can blow
+up (thesis Fig. 6.12). Two checks make that visible instead of silent:
+
+* always (cheap, on the device): a flowline cannot move further from its start than
+  s · max_f |v_f| along the surface, so a sample with |X_p(s) − X_p(0)| above
+  s · max|v| + ``escape_factor`` · ℓ_p (ℓ_p the mean edge length at p) has escaped;
+* on request, :meth:`Flowlines.distance_to_surface` (closest points through trimesh,
+  on the CPU: about 40 µs a sample) and :meth:`Flowlines.off_surface`, which flags
+  samples further than ``factor`` · ℓ_p from the mesh.
+
+Escaped flowlines are reported in ``Flowlines.escaped`` and by a
+:class:`FlowlineEscapeWarning`.
+"""
+import math
+import warnings
+from dataclasses import dataclass, field as dataclass_field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .expm import expm_multiply
+from .operators import CovariantDerivative
+
+#: Samples per flowline per unit of t / r_M (thesis ch. 5: n r_M / t ≈ 300 is ample).
+SAMPLES_PER_CHARACTERISTIC_LENGTH = 300
+
+
+class FlowlineEscapeWarning(UserWarning):
+    """Some flowlines moved further than the field's speed allows: the flow blew up."""
+
+
+def default_sample_count(mesh, t):
+    """n = round(300 · |t| / r_M), at least 2 (the thesis's rule)."""
+    return max(2, round(SAMPLES_PER_CHARACTERISTIC_LENGTH * abs(t) / mesh.characteristic_length))
+
+
+def vertex_edge_lengths(mesh):
+    """(|V|,): mean length of the edges at each vertex (0 for unreferenced vertices)."""
+    edges = mesh.edges.reshape(-1)
+    lengths = mesh.edge_lengths.detach().repeat_interleave(2)
+    total = torch.zeros(mesh.n_vertices, dtype=mesh.dtype, device=mesh.device).index_add(0, edges, lengths)
+    count = torch.bincount(edges, minlength=mesh.n_vertices).clamp_min(1)
+    return total / count
+
+
+@dataclass
+class Flowlines:
+    """The flowlines from every vertex of a mesh.
+
+    Attributes
+    ----------
+    points : (n, |V|, 3) tensor
+        points[i, p] is the flowline from vertex p at time times[i].
+    times : (n,) tensor
+    mesh : TriMesh
+    field : (|F|, 3) tensor, the field as given
+    info : solver information from :func:`torchflow.expm_multiply` (matrix products,
+        steps, Krylov sizes, error estimate)
+    escaped : (|V|,) bool tensor, flowlines that moved further than the speed bound
+    escape_factor : float, the margin of that bound in units of the local edge length
+    """
+
+    points: torch.Tensor
+    times: torch.Tensor
+    mesh: object
+    field: torch.Tensor
+    info: object = None
+    escaped: torch.Tensor = None
+    escape_factor: float = 1.0
+    _distances: torch.Tensor = dataclass_field(default=None, repr=False)
+
+    @property
+    def n_samples(self) -> int:
+        return self.points.shape[0]
+
+    def polyline(self, vertex):
+        """(n, 3): the samples of the flowline from ``vertex``."""
+        return self.points[:, vertex]
+
+    def lengths(self):
+        """(|V|,): length of each flowline's polyline through its samples."""
+        return torch.linalg.vector_norm(self.points[1:] - self.points[:-1], dim=2).sum(0)
+
+    def distance_to_surface(self, *, progress=False):
+        """(n, |V|): distance of every sample to the closest point of the mesh.
+
+        Uses trimesh's closest-point query on the CPU (about 40 µs a sample); computed
+        once and cached. For flowlines computed with ``project=True`` these are the
+        distances of the samples before they were projected (the drift).
+        """
+        if self._distances is None:
+            self._distances = closest_points(self.mesh, self.points, progress=progress)[1]
+        return self._distances
+
+    def off_surface(self, factor=1.0):
+        """(|V|,) bool: flowlines with a sample further than ``factor`` · ℓ_p from the mesh."""
+        threshold = factor * vertex_edge_lengths(self.mesh)
+        return (self.distance_to_surface() > threshold).any(0)
+
+    def save(self, path):
+        """Write ``.npz`` (points, times, vertices, faces, field), or ``.ply``/``.obj`` polylines."""
+        path = Path(path)
+        suffix = path.suffix.lower()
+        if suffix == ".npz":
+            np.savez_compressed(
+                path,
+                points=self.points.detach().cpu().numpy(),
+                times=self.times.detach().cpu().numpy(),
+                vertices=self.mesh.vertices.detach().cpu().numpy(),
+                faces=self.mesh.faces.cpu().numpy(),
+                field=self.field.detach().cpu().numpy(),
+            )
+        elif suffix in (".ply", ".obj", ".vtk"):
+            from .viz.export import save_polylines
+
+            save_polylines(path, self.points)
+        else:
+            raise ValueError(f"unsupported flowline format {suffix!r}: use .npz, .ply, .obj or .vtk")
+        return path
+
+
+def closest_points(mesh, points, *, progress=False, chunk=20000):
+    """Closest points on the mesh to ``points`` (..., 3) and their distances (...).
+
+    trimesh's proximity query, on the CPU, in chunks (with a tqdm bar when asked).
+    """
+    from trimesh.proximity import closest_point
+
+    surface = mesh.to_trimesh()
+    flat = points.detach().reshape(-1, 3).cpu().numpy()
+    starts = range(0, flat.shape[0], chunk)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc="closest points", unit="chunk")
+    found = [closest_point(surface, flat[i : i + chunk]) for i in starts]
+    closest = torch.from_numpy(np.concatenate([f[0] for f in found])).to(points).view(points.shape)
+    distances = torch.from_numpy(np.concatenate([f[1] for f in found])).to(points).view(points.shape[:-1])
+    return closest, distances
+
+
+def _sample_times(mesh, t, n, times):
+    if times is not None:
+        if t is not None or n is not None:
+            raise ValueError("give either t (and optionally n) or times, not both")
+        times = torch.as_tensor(times, dtype=mesh.dtype, device=mesh.device)
+        if times.ndim != 1 or times.numel() < 1:
+            raise ValueError(f"times must be a non-empty 1-D sequence, got shape {tuple(times.shape)}")
+        return times
+    if t is None:
+        raise ValueError("give the flow time t (e.g. t = 0.1 * mesh.characteristic_length) or times")
+    t = float(t)
+    if not math.isfinite(t):
+        raise ValueError(f"t must be finite, got {t}")
+    n = default_sample_count(mesh, t) if n is None else int(n)
+    if n < 2:
+        raise ValueError(f"n must be at least 2 (the start and the end), got {n}")
+    return torch.linspace(0.0, t, n, dtype=mesh.dtype, device=mesh.device)
+
+
+def flowlines(
+    mesh,
+    v,
+    t=None,
+    n=None,
+    *,
+    times=None,
+    method="krylov",
+    tol=None,
+    strict=False,
+    project=False,
+    escape_factor=1.0,
+    operator=None,
+    **options,
+):
+    """Flowlines of the face field ``v`` from every vertex, X(s) = exp(s D_v) X.
+
+    Parameters
+    ----------
+    mesh : TriMesh
+    v : (|F|, 3) tensor, tangent, of the mesh's dtype and device
+        Used exactly as given (no hidden rescaling); normalize with
+        :func:`torchflow.fields.normalize` for the thesis's parameters.
+    t : float
+        Flow time; samples at ``linspace(0, t, n)``. In units of the characteristic
+        length: ``t = 0.1 * mesh.characteristic_length``. Negative t flows backwards.
+    n : int, optional
+        Number of samples, default round(300 · |t| / r_M), at least 2.
+    times : 1-D sequence, optional
+        Explicit sample times instead of t and n (monotone, any start).
+    method, tol, **options
+        Passed to :func:`torchflow.expm_multiply` ("krylov", "taylor", "ode", "dense").
+    strict : bool
+        Raise instead of warning when v is not tangent.
+    project : bool
+        Snap every sample to its closest point on the mesh. The functional flowlines
+        drift off coarse meshes by O(edge length); projecting puts them back on the
+        surface (for pictures and for comparisons with surface tracers) but is a
+        closest-point query per sample on the CPU (about 40 µs a sample, so ~2 s for
+        50k samples) and breaks differentiability in the positions. The escape test
+        runs on the unprojected samples.
+    escape_factor : float
+        Margin, in local edge lengths, of the escape test (see the module notes).
+    operator : CovariantDerivative, optional
+        A cached D_v builder for this mesh, to reuse between calls.
+
+    Returns
+    -------
+    Flowlines
+        ``.points`` has shape (n, |V|, 3).
+    """
+    sample_times = _sample_times(mesh, t, n, times)
+    build = CovariantDerivative(mesh) if operator is None else operator
+    D = build(v, strict=strict)
+    points, info = expm_multiply(D, mesh.vertices, sample_times, method=method, tol=tol, return_info=True, **options)
+    escaped = escaped_flowlines(mesh, v, points, sample_times, factor=escape_factor)
+    distances = None
+    if project:
+        points, distances = closest_points(mesh, points, progress=points.shape[0] * points.shape[1] > 10**6)
+    return Flowlines(points, sample_times, mesh, v, info, escaped, escape_factor, distances)
+
+
+def escaped_flowlines(mesh, v, points, times, *, factor=1.0):
+    """(|V|,) bool: flowlines with a sample beyond the speed bound, with a warning.
+
+    Sample i of flowline p has escaped when it is not finite or when
+    |points[i, p] − X_p| > |times[i]| · max_f |v_f| + factor · ℓ_p, ℓ_p the mean length
+    of the edges at p: no path on the surface at speed ≤ max|v| gets that far.
+
+    Parameters
+    ----------
+    v : (|F|, 3) tensor; points : (n, |V|, 3) tensor; times : (n,) tensor
+    """
+    speed = torch.linalg.vector_norm(v.detach(), dim=1).max()
+    travelled = torch.linalg.vector_norm(points.detach() - mesh.vertices.detach(), dim=2)
+    allowed = times.detach().abs().unsqueeze(1) * speed + factor * vertex_edge_lengths(mesh)
+    escaped = (~torch.isfinite(travelled) | (travelled > allowed)).any(0)
+    count = int(escaped.sum())
+    if count:
+        first = torch.nonzero(escaped).flatten()[:5].tolist()
+        warnings.warn(
+            f"{count} of {mesh.n_vertices} flowlines moved further than the field's speed allows "
+            f"(by more than {factor:g} local edge lengths; first vertices {first}): the flow blew up, "
+            "typically on folded or very irregular triangles. See Flowlines.escaped.",
+            FlowlineEscapeWarning,
+            stacklevel=2,
+        )
+    return escaped
