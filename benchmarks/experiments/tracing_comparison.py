@@ -1,0 +1,99 @@
+"""Functional flowlines against the face-walking tracer on refinements of the teddy (Figs. 6.3–6.4).
+
+One random v_LB field is built on the teddy and carried unchanged to its midpoint subdivisions
+(every child face lies in its parent's plane, so the piecewise-constant field is the same field).
+From the same seed vertices, the functional flowline (t = 0.2 r_M, 60 samples) and the traced
+path for the same time are cut to the shorter of the two lengths and resampled to 29 points at
+equal arc length; the error of a seed is the largest distance between corresponding samples,
+in units of r_M. The tracer is exact for this field, so the error is the functional method's.
+
+    python benchmarks/experiments/tracing_comparison.py            # levels 0 1 2, 3000 seeds
+    python benchmarks/experiments/tracing_comparison.py --quick    # levels 0 1, 200 seeds, k = 10
+"""
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
+from common import (  # noqa: E402
+    PROBES, below, command_line, curve, load_shared, markdown_table, parser, polyline_lengths,
+    resample_by_arc_length, subdivide, write_report,
+)
+from torchflow import FlowlineEscapeWarning, fields, flowlines, trace  # noqa: E402
+from torchflow.metrics import sample_errors  # noqa: E402
+from torchflow.viz.plots import plot_error_curves  # noqa: E402
+
+RESAMPLED = 29
+FLOW_SAMPLES = 60
+
+
+def compare(mesh, v, seeds, t, r_M):
+    """Max sample error (S,) of the functional flowlines against traced paths, and timings."""
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlowlineEscapeWarning)
+        flow = flowlines(mesh, v, t, FLOW_SAMPLES)
+    flow_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    traced = trace(mesh, v, seeds, max_time=t)
+    trace_seconds = time.perf_counter() - start
+    functional = flow.points[:, seeds].transpose(0, 1)
+    length = torch.minimum(polyline_lengths(functional), traced.lengths)
+    ours = resample_by_arc_length(functional, RESAMPLED, length)
+    reference = traced.resample(RESAMPLED, length=length)
+    errors = sample_errors(ours.transpose(0, 1), reference.transpose(0, 1), r_M).max(0).values
+    sinks = sum(reason == "sink" for reason in traced.stop_reasons)
+    return errors, flow_seconds, trace_seconds, sinks, int(flow.escaped[seeds].sum())
+
+
+def main(argv=None):
+    """Run the comparison; returns the table rows."""
+    args_parser = parser(__doc__)
+    args_parser.add_argument("--levels", type=int, default=None, help="subdivision levels after the original")
+    args_parser.add_argument("--seeds", type=int, default=None, help="random seed vertices (of the original mesh)")
+    args_parser.add_argument("--k", type=int, default=None, help="eigenfunctions in v_LB")
+    args = args_parser.parse_args(argv)
+    levels = args.levels if args.levels is not None else (1 if args.quick else 2)
+    n_seeds = args.seeds or (200 if args.quick else 3000)
+    k = args.k or (10 if args.quick else 100)
+
+    coarse = load_shared("teddy.off")
+    r_M = coarse.characteristic_length
+    t = 0.2 * r_M
+    v = fields.random_lb_field(coarse, k=k, seed=0)
+    seeds = torch.from_numpy(np.sort(np.random.default_rng(0).choice(coarse.n_vertices, n_seeds, replace=False)))
+    rows, curves = [], {}
+    for level, (mesh, parents) in enumerate(subdivide(coarse, levels)):
+        errors, flow_seconds, trace_seconds, sinks, escaped = compare(mesh, v[parents], seeds, t, r_M)
+        curves[f"|V| = {mesh.n_vertices}"] = curve(errors)
+        rows.append(
+            [level, mesh.n_vertices, f"{errors.median():.2e}", f"{errors.quantile(0.9):.2e}", f"{errors.max():.2e}"]
+            + [f"{below(errors, p):.1f}%" for p in PROBES]
+            + [f"{flow_seconds:.2f}", f"{trace_seconds:.2f}", sinks, escaped]
+        )
+        print(f"level {level}: |V| = {mesh.n_vertices} done", file=sys.stderr)
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    png = plot_error_curves(
+        curves, args.out / "tracing_comparison.png", xlabel="max sample error / $r_M$",
+        title=f"teddy, v_LB (k={k}), t = 0.2 r_M, {RESAMPLED} samples",
+    )
+    header = ["level", "|V|", "median", "90th pct", "max"] + [f"E({p:g})" for p in PROBES] + [
+        "flowlines (s)", "tracer (s)", "tracer sinks", "escaped"]
+    write_report(args.out, "tracing_comparison", command_line("tracing_comparison.py", argv), [
+        f"Teddy ({coarse.n_vertices} V) and {levels} midpoint subdivision(s); one v_LB field (k = {k}, seed 0) "
+        f"carried to every level; {n_seeds} random seed vertices of the original mesh; t = 0.2 r_M, "
+        f"{FLOW_SAMPLES} flowline samples; both lines cut to the shorter length and resampled to {RESAMPLED} "
+        f"points; error = max sample distance / r_M (r_M = {r_M:.4f}). Plot: {png.name}.",
+        "",
+        *markdown_table(header, rows),
+    ])
+    return rows
+
+
+if __name__ == "__main__":
+    main()

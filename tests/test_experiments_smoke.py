@@ -1,0 +1,42 @@
+"""Smoke tests of the chapter-6 experiment scripts: each runs its smallest version and writes its outputs."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "benchmarks" / "experiments"
+SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+
+# name -> (extra arguments that make the run smaller still, outputs, shared meshes it needs)
+CASES = {
+    "tracing_comparison": (["--levels", "0", "--seeds", "50", "--k", "5"], ["tracing_comparison.png"], ["teddy.off"]),
+    "surface_distance": (
+        ["--cylinders", "2", "--teddy-levels", "0", "--teddy-samples", "50"],
+        ["surface_distance_cylinder.png", "surface_distance_teddy.png"],
+        ["teddy.off"],
+    ),
+    "locality": (["--vertices", "3", "--k", "5"], ["locality.png"], ["bunny.obj"]),
+    "singularities": (["--cells", "8"], ["singularities.png", "singularity_saddle.png"], []),
+    "timings": (["--levels", "2", "3"], ["timings.png"], ["bunny.obj", "spot.obj"]),
+}
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(f"experiments_{name}", EXPERIMENTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_experiment_quick_run_writes_plot_and_table(name, tmp_path):
+    extra, outputs, needed = CASES[name]
+    missing = [mesh for mesh in needed if not (SHARED_MESHES / mesh).is_file()]
+    if missing:
+        pytest.skip(f"needs {', '.join(missing)} from {SHARED_MESHES}, which is absent")
+    rows = load(name).main(["--quick", "--out", str(tmp_path)] + extra)
+    assert rows
+    for output in outputs:
+        assert (tmp_path / output).stat().st_size > 0
+    table = (tmp_path / f"{name}.md").read_text()
+    assert "|---|" in table
