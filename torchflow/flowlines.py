@@ -211,7 +211,8 @@ def flowlines(
     escape_factor : float
         Margin, in local edge lengths, of the escape test (see the module notes).
     operator : CovariantDerivative, optional
-        A cached D_v builder for this mesh, to reuse between calls.
+        The D_v builder; default the one cached on the mesh
+        (:meth:`CovariantDerivative.of`), so the pattern is computed once per mesh.
 
     Returns
     -------
@@ -219,7 +220,7 @@ def flowlines(
         ``.points`` has shape (n, |V|, 3).
     """
     sample_times = _sample_times(mesh, t, n, times)
-    build = CovariantDerivative(mesh) if operator is None else operator
+    build = CovariantDerivative.of(mesh) if operator is None else operator
     D = build(v, strict=strict)
     points, info = expm_multiply(D, mesh.vertices, sample_times, method=method, tol=tol, return_info=True, **options)
     escaped = escaped_flowlines(mesh, v, points, sample_times, factor=escape_factor)

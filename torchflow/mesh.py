@@ -76,6 +76,8 @@ class TriMesh:
             raise MeshError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         self.vertices = _as_vertex_tensor(vertices, dtype, device)
         self.faces = _as_face_tensor(faces, self.vertices.device)
+        #: Operators precomputed for this mesh (e.g. the D_v pattern), keyed by name.
+        self.cache = {}
         if validate:
             check_mesh(self.vertices, self.faces)
 

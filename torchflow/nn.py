@@ -82,13 +82,9 @@ class Flow(_MeshModule):
             raise ValueError("give either t (and optionally n) or times, not both")
         self.register_buffer("times", torch.as_tensor(times, dtype=mesh.dtype).reshape(-1))
         self.method, self.tol = method, tol
-        self._builder = None
 
     def _build(self, v):
-        mesh = self.mesh
-        if self._builder is None or self._builder.mesh is not mesh:
-            self._builder = CovariantDerivative(mesh)
-        return self._builder(v, check=False)
+        return CovariantDerivative.of(self.mesh)(v, check=False)
 
     def forward(self, v, features=None):
         n_vertices, n_faces = self.vertices.shape[0], self.faces.shape[0]

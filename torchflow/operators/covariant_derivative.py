@@ -107,6 +107,13 @@ class CovariantDerivative:
         self.crow_indices = torch.cat([row_counts.new_zeros(1), torch.cumsum(row_counts, 0)])
         self._cached_geometry = None if mesh.vertices.requires_grad else self._geometry(mesh.vertices)
 
+    @classmethod
+    def of(cls, mesh):
+        """The builder cached on ``mesh`` (made on first use), so the pattern is computed once per mesh."""
+        if "covariant_derivative" not in mesh.cache:
+            mesh.cache["covariant_derivative"] = cls(mesh)
+        return mesh.cache["covariant_derivative"]
+
     @property
     def nnz(self) -> int:
         return self.col_indices.shape[0]
@@ -162,7 +169,7 @@ def covariant_derivative(mesh, v, *, strict=False):
     strict : bool
         Raise instead of warning when ``v`` is not tangent.
 
-    For many fields on one mesh use :class:`CovariantDerivative`, which keeps the
-    pattern between calls.
+    The pattern is computed on the first call for a mesh and kept in ``mesh.cache``
+    (see :meth:`CovariantDerivative.of`).
     """
-    return CovariantDerivative(mesh)(v, strict=strict)
+    return CovariantDerivative.of(mesh)(v, strict=strict)
