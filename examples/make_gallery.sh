@@ -10,7 +10,7 @@ mkdir -p "$out"
 torchflow demo --subdivisions 5 --out "$out/icosphere.png" --quiet
 torchflow demo --mesh torus --out "$out/torus.png" --quiet
 if [ -d "$meshes" ]; then
-    torchflow flow "$meshes/spot.obj" --out "$out/spot.png" --quiet
-    torchflow flow "$meshes/cat.obj" --field rot-z --out "$out/cat.png" --quiet
-    torchflow flow "$meshes/bunny.obj" --seed 3 --out "$out/bunny.png" --quiet
+    torchflow flow "$meshes/spot.obj" --up y --view back --out "$out/spot.png" --quiet
+    torchflow flow "$meshes/cat.obj" --up y --view back --out "$out/cat.png" --quiet
+    torchflow flow "$meshes/bunny.obj" --seed 3 --up y --view front --out "$out/bunny.png" --quiet
 fi

@@ -15,6 +15,7 @@ import torch
 
 FIELDS = ("lb", "grad-z", "rot-z")
 METHODS = ("krylov", "taylor", "ode")
+VIEWS = ("iso", "front", "back", "side", "top", "bottom")
 
 
 class CommandError(Exception):
@@ -101,7 +102,7 @@ def _flow_and_render(mesh, args, mesh_label):
     if args.out:
         start = time.perf_counter()
         image = render(mesh, result, face_values=fields.norm(mesh, v), path=args.out, title=mesh_label,
-                       colorbar_title="|v|")
+                       colorbar_title="|v|", camera=args.view, up_axis=args.up)
         clock["render"] = time.perf_counter() - start
         backend = image.backend
     if args.save:
@@ -178,6 +179,8 @@ def _flow_options(parser, default_out):
     parser.add_argument("--out", type=lambda text: Path(text) if text else None, default=default_out,
                         help=f"PNG picture to write, '' for none (default: {default_out})")
     parser.add_argument("--save", type=Path, default=None, help="also save the flowlines (.npz, .ply, .obj or .vtk)")
+    parser.add_argument("--view", choices=VIEWS, default="iso", help="camera of the picture (default: iso)")
+    parser.add_argument("--up", choices=("z", "y"), default="z", help="the mesh's up axis, for the camera (default: z)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
