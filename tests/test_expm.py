@@ -312,7 +312,8 @@ def test_error_messages(args, kwargs, error, message):
 
 def test_dense_refuses_large_n():
     A = torch.sparse_csr_tensor(
-        torch.arange(6001), torch.arange(6000), torch.ones(6000, dtype=torch.float64), size=(6000, 6000)
+        torch.arange(6001), torch.arange(6000), torch.ones(6000, dtype=torch.float64), size=(6000, 6000),
+        check_invariants=False,
     )
     with pytest.raises(ValueError, match=r"'dense' .* limited to n <= 5000 \(got n = 6000\)"):
         expm_multiply(A, torch.ones(6000, dtype=torch.float64), 1.0, method="dense")
