@@ -1,4 +1,5 @@
 """nn.Modules: shapes, batches, dtypes, agreement with the functional API, gradients."""
+import copy
 import math
 
 import pytest
@@ -84,3 +85,47 @@ def test_modules_move_with_dtype(sphere):
     module = SpectralField(sphere, 5).float()
     assert module().dtype == torch.float32
     assert module.eigen_gradients.dtype == torch.float32
+
+
+@pytest.mark.parametrize("make_field", ["spectral", "potential", "face"])
+def test_flow_backward_through_field_modules_float32_matches_float64(sphere, make_field):
+    torch.manual_seed(0)
+    if make_field == "spectral":
+        fields64 = [SpectralField(sphere, 6) for _ in range(2)]
+    elif make_field == "potential":
+        fields64 = [PotentialField(sphere, normalized=True) for _ in range(2)]
+        for module in fields64:
+            with torch.no_grad():
+                module.f.normal_()
+                module.g.normal_()
+    else:
+        fields64 = [FaceField(sphere, 0.1 * torch.randn(sphere.n_faces, 3, dtype=torch.float64), normalized=True) for _ in range(2)]
+    features64 = torch.randn(2, sphere.n_vertices, 2, dtype=torch.float64)
+    weights64 = torch.randn(2, 4, sphere.n_vertices, 2, dtype=torch.float64)
+
+    def gradients(dtype):
+        # The float32 copies share the float64 modules' eigenbasis and initial values.
+        modules = [copy.deepcopy(module).to(dtype) for module in fields64]
+        features = features64.to(dtype).requires_grad_()
+        out = Flow(sphere, 0.2, 4).to(dtype)(torch.stack([module() for module in modules]), features)
+        assert out.shape == (2, 4, sphere.n_vertices, 2) and out.dtype == dtype
+        (weights64.to(dtype) * out).sum().backward()
+        grads = [p.grad for module in modules for p in module.parameters()] + [features.grad]
+        assert all(g is not None and g.dtype == dtype and bool(torch.isfinite(g).all()) for g in grads)
+        return grads
+
+    for g32, g64 in zip(gradients(torch.float32), gradients(torch.float64)):
+        torch.testing.assert_close(g32.double(), g64, rtol=0, atol=2e-3 * float(g64.abs().max()))
+
+
+def test_learn_field_example_runs_quick(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "learn_field.py"
+    spec = importlib.util.spec_from_file_location("learn_field", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    error = example.main(["--quick", "--out", str(tmp_path)])
+    assert (tmp_path / "learn_field.png").is_file()
+    assert error < 1e-2

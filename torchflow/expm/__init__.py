@@ -10,8 +10,30 @@ for sparse (CSR/COO), dense or matrix-free A of size n × n and B of shape (n,) 
 * ``"taylor"``: truncated Taylor series after Al-Mohy & Higham (:mod:`.taylor`);
 * ``"ode"``: torchdiffeq ``odeint`` on dX/dt = A X, the independent cross-check (:mod:`.ode`);
 * ``"dense"``: ``torch.linalg.matrix_exp``, small n only (:mod:`.dense`).
+
+Gradients
+---------
+When grad mode is on and A, B or a tensor t requires grad, the call runs through a
+``torch.autograd.Function`` (:mod:`.adjoint`): the forward is the chosen method, untaped;
+the backward solves the adjoint problem with the same method, tol and options on Aᵀ, from
+the last time back to 0, injecting each output's gradient G_i at its time t_i:
+
+* B: ∂B = Σ_i exp(t_i Aᵀ) G_i;  t: ∂t_i = ⟨G_i, A X(t_i)⟩;
+* A: ∂A = Σ_i ∫_0^{t_i} exp((t_i − s)Aᵀ) G_i X(s)ᵀ ds by Gauss–Legendre quadrature per
+  grid interval, of an order chosen from ‖A‖·Δt so that it meets tol. A sparse CSR (or
+  COO) A gets its gradient on its own pattern only (nnz values, never an n × n matrix); a
+  dense A a dense gradient; a matrix-free operator none (gradients reach B and t only;
+  Aᵀ is applied as the vector–Jacobian product of its ``matmul``).
+
+For a CSR A built from a values tensor, build it with
+``torchflow.operators.csr_tensor`` (as ``CovariantDerivative`` does): torch's own
+``sparse_csr_tensor`` differentiates through a dense n × n matrix. The backward costs one
+solve per grid interval on Aᵀ plus forward solves for X at the quadrature nodes; it keeps
+the outputs and O(len(t)) further n × k vectors. Only first derivatives: backward with
+``create_graph=True`` (double backward) raises a RuntimeError.
 """
 from ._checks import default_tol, make_problem
+from .adjoint import differentiable_solve, requires_grad
 from .dense import MAX_DENSE_SIZE, expm_multiply_dense
 from .info import ExpmInfo
 from .krylov import expm_multiply_krylov
@@ -88,7 +110,10 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, return_info=False, **op
         raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
     problem = make_problem(A, B, t)
     tolerance = default_tol(problem.dtype, tol)
-    result, info = METHODS[method](problem, tolerance, **options)
+    if requires_grad(problem, t):
+        result, info = differentiable_solve(METHODS[method], problem, t, tolerance, options)
+    else:
+        result, info = METHODS[method](problem, tolerance, **options)
     result = problem.shape_result(result)
     return (result, info) if return_info else result
 

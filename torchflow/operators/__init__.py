@@ -5,6 +5,7 @@ mass_matrix |V|×|V|, face_mass_matrix (G_F) 3|F|×3|F|, face_to_vertex (I_FV) |
 face_dot ([v]•ᵀ) |F|×3|F|, face_scale ([v]•) 3|F|×|F|, rotation (J) 3|F|×3|F|,
 edge_operator (E) 3|F|×|V|, covariant_derivative (D_v) |V|×|V|.
 """
+from ._sparse import csr_tensor
 from .covariant_derivative import (
     CovariantDerivative,
     NonTangentFieldWarning,
@@ -28,6 +29,7 @@ __all__ = [
     "corner_cotangents",
     "cotan_laplacian",
     "covariant_derivative",
+    "csr_tensor",
     "cross_product_matrices",
     "div",
     "edge_operator",

@@ -2,6 +2,42 @@
 import torch
 
 
+class _CSRFromValues(torch.autograd.Function):
+    """A CSR matrix from its values on a fixed pattern; the gradient stays on the pattern."""
+
+    @staticmethod
+    def forward(ctx, values, crow, col, shape):
+        ctx.save_for_backward(crow, col)
+        return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
+
+    @staticmethod
+    def backward(ctx, grad):
+        crow, col = ctx.saved_tensors
+        same_pattern = grad.layout == torch.sparse_csr and torch.equal(grad.crow_indices(), crow)
+        if same_pattern and torch.equal(grad.col_indices(), col):
+            return grad.values(), None, None, None
+        rows = torch.repeat_interleave(torch.arange(len(crow) - 1, device=crow.device), crow[1:] - crow[:-1])
+        return grad.to_dense()[rows, col], None, None, None
+
+
+def csr_tensor(crow, col, values, shape):
+    """``torch.sparse_csr_tensor(crow, col, values, shape)`` whose gradient reaches ``values`` on the pattern.
+
+    torch's own constructor differentiates through a dense n × n matrix (sparse_mask and
+    to_dense in its backward), which does not fit in memory for a mesh; here a gradient
+    arriving as a CSR on the same pattern (from ``A.values()``, e.g. in
+    :func:`torchflow.expm_multiply`) costs O(nnz). Other gradients are gathered on the pattern.
+
+    Parameters
+    ----------
+    crow : (n_rows + 1,) int64 tensor
+    col : (nnz,) int64 tensor, sorted within each row, no duplicates (not checked)
+    values : (nnz,) float tensor, may require grad
+    shape : (n_rows, n_cols)
+    """
+    return _CSRFromValues.apply(values, crow, col, tuple(shape))
+
+
 def csr_from_triplets(rows, cols, values, shape):
     """Sum duplicate (row, col) entries and return a ``torch.sparse_csr`` tensor of ``shape``.
 

@@ -19,6 +19,7 @@ import warnings
 
 import torch
 
+from ._sparse import csr_tensor
 from .face_to_vertex import face_to_vertex_weights
 from .grad import hat_gradients
 
@@ -154,7 +155,7 @@ class CovariantDerivative:
         contributions = weights.unsqueeze(2) * directional.unsqueeze(1)
         values = contributions.new_zeros(self.nnz).index_add(0, self.slots, contributions.reshape(-1))
         n = self.mesh.n_vertices
-        return torch.sparse_csr_tensor(self.crow_indices, self.col_indices, values, (n, n), check_invariants=False)
+        return csr_tensor(self.crow_indices, self.col_indices, values, (n, n))
 
 
 def covariant_derivative(mesh, v, *, strict=False):
