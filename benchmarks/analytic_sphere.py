@@ -4,7 +4,9 @@ Unit icospheres |V| = 642 … 163842, v = β grad Z and v = β J grad Z (normali
 t = 0.2 r_M, 30 equally spaced samples; error of every sample against the exact flow
 in units of r_M. Writes the E(e_th) curves (percentage of vertices whose max sample
 error is below e_th) as a PNG and a markdown table, and times the whole computation
-(build D_v + exponential) next to scipy's expm_multiply on the same operator and grid.
+(build D_v + exponential + escape check) next to scipy's expm_multiply on the same operator
+and grid: for a new field on a mesh whose D_v pattern is cached, and for a first call that
+builds the pattern too.
 
     python benchmarks/analytic_sphere.py                 # levels 3..7, PNG in benchmarks/out
     python benchmarks/analytic_sphere.py --levels 3 4 --repeats 1
@@ -47,13 +49,16 @@ def run_level(level, repeats, n_samples=30):
     curves = {}
     for name, make in CASES.items():
         case = make(mesh)
-        # End to end: a fresh D_v builder (pattern included) and the exponential.
-        seconds, result = median_time(
+        # A new field on a mesh whose D_v pattern is cached (the library's default path),
+        # and a first call that also builds the pattern.
+        flowlines(mesh, case.field, t, n_samples)
+        seconds, result = median_time(lambda: flowlines(mesh, case.field, t, n_samples), repeats)
+        first_seconds, _ = median_time(
             lambda: flowlines(mesh, case.field, t, n_samples, operator=CovariantDerivative(mesh)), repeats
         )
         exact = case.exact_flow(mesh.vertices, result.times)
         worst = sample_errors(result.points, exact, mesh.characteristic_length).max(0).values
-        row[name] = {"max": float(worst.max()), "seconds": seconds, "matvecs": result.info.matvecs}
+        row[name] = {"max": float(worst.max()), "seconds": seconds, "first": first_seconds, "matvecs": result.info.matvecs}
         curves[f"{name}, {mesh.n_vertices} vertices"] = (THRESHOLDS, error_curve(worst, THRESHOLDS).numpy())
         if name == "grad Z":
             D = CovariantDerivative(mesh)(case.field)
@@ -89,13 +94,13 @@ def main(argv=None):
         f"{date.today()}, torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}, float64, "
         f"median of {args.repeats}; plot: {png.name}",
         "",
-        "| |V| | max error β grad Z | max error β J grad Z | torchflow, grad Z (s) | products | scipy expm_multiply (s) | scipy / torchflow | torchflow vs scipy (r_M) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| |V| | max error β grad Z | max error β J grad Z | torchflow, grad Z (s) | first call, with pattern (s) | products | scipy expm_multiply (s) | scipy / torchflow | torchflow vs scipy (r_M) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         g, j = r["grad Z"], r["J grad Z"]
         lines.append(
-            f"| {r['n_vertices']} | {g['max']:.2e} | {j['max']:.2e} | {g['seconds']:.3f} | {g['matvecs']} | "
+            f"| {r['n_vertices']} | {g['max']:.2e} | {j['max']:.2e} | {g['seconds']:.3f} | {g['first']:.3f} | {g['matvecs']} | "
             f"{r['scipy_seconds']:.3f} | {r['scipy_seconds'] / g['seconds']:.1f}× | {r['vs_scipy']:.1e} |"
         )
     lines += ["", "E(e_th), percentage of vertices with max error below e_th:", ""]

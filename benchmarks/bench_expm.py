@@ -181,7 +181,15 @@ def benchmark_case(name, dtypes, repeats, quick):
     rows = []
     for dtype in dtypes:
         for method, run in method_runs(matrix, X, times, dtype, quick):
-            seconds, (result, products, memory) = _timed(run, repeats)
+            try:
+                seconds, (result, products, memory) = _timed(run, repeats)
+            except RuntimeError as failure:
+                # A solver that gives up (torchdiffeq's step-size underflow) is a result too.
+                rows.append({"mesh": label, "n": X.shape[0], "dtype": str(dtype).replace("torch.", ""), "method": method,
+                             "seconds": float("nan"), "error": float("nan"), "products": None,
+                             "memory": f"failed: {str(failure).split(':')[0]}"})
+                print(_format_row(rows[-1]), flush=True)
+                continue
             rows.append(
                 {
                     "mesh": label,

@@ -125,3 +125,10 @@ def test_with_vertices_checks_shape():
     torch.testing.assert_close(moved.total_area, 4 * mesh.total_area)
     with pytest.raises(MeshError, match="vertices must have shape"):
         mesh.with_vertices(mesh.vertices[:-1])
+
+
+def test_local_edge_lengths_average_the_edges_at_each_vertex():
+    mesh = meshes.torus(major_sections=12, minor_sections=8)
+    edges, lengths = mesh.edges.reshape(-1), mesh.edge_lengths.repeat_interleave(2)
+    total = torch.zeros(mesh.n_vertices, dtype=torch.float64).index_add(0, edges, lengths)
+    torch.testing.assert_close(mesh.local_edge_lengths, total / torch.bincount(edges), rtol=1e-14, atol=0)

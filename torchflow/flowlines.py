@@ -43,15 +43,6 @@ def default_sample_count(mesh, t):
     return max(2, round(SAMPLES_PER_CHARACTERISTIC_LENGTH * abs(t) / mesh.characteristic_length))
 
 
-def vertex_edge_lengths(mesh):
-    """(|V|,): mean length of the edges at each vertex (0 for unreferenced vertices)."""
-    edges = mesh.edges.reshape(-1)
-    lengths = mesh.edge_lengths.detach().repeat_interleave(2)
-    total = torch.zeros(mesh.n_vertices, dtype=mesh.dtype, device=mesh.device).index_add(0, edges, lengths)
-    count = torch.bincount(edges, minlength=mesh.n_vertices).clamp_min(1)
-    return total / count
-
-
 @dataclass
 class Flowlines:
     """The flowlines from every vertex of a mesh.
@@ -103,7 +94,7 @@ class Flowlines:
 
     def off_surface(self, factor=1.0):
         """(|V|,) bool: flowlines with a sample further than ``factor`` · ℓ_p from the mesh."""
-        threshold = factor * vertex_edge_lengths(self.mesh)
+        threshold = factor * self.mesh.local_edge_lengths
         return (self.distance_to_surface() > threshold).any(0)
 
     def save(self, path):
@@ -243,8 +234,9 @@ def escaped_flowlines(mesh, v, points, times, *, factor=1.0):
     """
     speed = torch.linalg.vector_norm(v.detach(), dim=1).max()
     travelled = torch.linalg.vector_norm(points.detach() - mesh.vertices.detach(), dim=2)
-    allowed = times.detach().abs().unsqueeze(1) * speed + factor * vertex_edge_lengths(mesh)
-    escaped = (~torch.isfinite(travelled) | (travelled > allowed)).any(0)
+    allowed = times.detach().abs().unsqueeze(1) * speed + factor * mesh.local_edge_lengths
+    # Written as not-within so that NaN samples count as escaped too.
+    escaped = (~(travelled <= allowed)).any(0)
     count = int(escaped.sum())
     if count:
         first = torch.nonzero(escaped).flatten()[:5].tolist()

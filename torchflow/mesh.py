@@ -224,6 +224,19 @@ class TriMesh:
         return torch.linalg.vector_norm(self.vertices[e[:, 1]] - self.vertices[e[:, 0]], dim=1)
 
     @cached_property
+    def local_edge_lengths(self):
+        """(|V|,): mean length of the edges at each vertex (0 for unreferenced vertices).
+
+        Taken over the faces' edges, so each edge counts once per face it borders (the
+        plain mean on closed manifold meshes); no edge table is needed.
+        """
+        corners = self.face_corners.detach()
+        lengths = torch.linalg.vector_norm(corners[:, [1, 2, 0]] - corners, dim=2)  # edge a → a+1
+        ends = torch.cat([self.faces, self.faces[:, [1, 2, 0]]]).reshape(-1)
+        total = torch.zeros(self.n_vertices, dtype=self.dtype, device=self.device).index_add(0, ends, lengths.repeat(2, 1).reshape(-1))
+        return total / torch.bincount(ends, minlength=self.n_vertices).clamp_min(1)
+
+    @cached_property
     def mean_edge_length(self) -> float:
         return float(self.edge_lengths.detach().mean())
 

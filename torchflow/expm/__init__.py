@@ -32,6 +32,10 @@ solve per grid interval on Aᵀ plus forward solves for X at the quadrature node
 the outputs and O(len(t)) further n × k vectors. Only first derivatives: backward with
 ``create_graph=True`` (double backward) raises a RuntimeError.
 """
+import warnings
+
+import torch
+
 from ._checks import default_tol, make_problem
 from .adjoint import differentiable_solve, requires_grad
 from .dense import MAX_DENSE_SIZE, expm_multiply_dense
@@ -114,8 +118,23 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, return_info=False, **op
         result, info = differentiable_solve(METHODS[method], problem, t, tolerance, options)
     else:
         result, info = METHODS[method](problem, tolerance, **options)
+    # One reduction instead of an elementwise test: the sum is finite iff every entry is
+    # (short of entries near the largest float, which count as an overflow too).
+    if not bool(torch.isfinite(result.sum())):
+        info.error_estimate = float("inf")
+        warnings.warn(
+            f"expm_multiply ({method}, {str(problem.dtype).replace('torch.', '')}): the result has NaN or inf "
+            "entries: exp(tA)B overflowed (|A| is large and its flow grows; on meshes, slivers or folds). "
+            "Use float64, shorter times, or repair the mesh.",
+            ExpmOverflowWarning,
+            stacklevel=2,
+        )
     result = problem.shape_result(result)
     return (result, info) if return_info else result
 
 
-__all__ = ["METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "expm_multiply"]
+class ExpmOverflowWarning(RuntimeWarning):
+    """exp(tA)B overflowed: the result holds NaN or inf entries."""
+
+
+__all__ = ["METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "ExpmOverflowWarning", "expm_multiply"]

@@ -41,9 +41,16 @@ def expm_multiply_ode(problem, tol, *, ode_method="dopri5", rtol=None, atol=None
     result = problem.new_result()
     for sweep in problem.sweeps:
         grid = torch.tensor([0.0] + [sweep.sign * x for x in sweep.times], dtype=B.dtype, device=B.device)
-        trajectory = odeint(
-            lambda _, X: operator.matmul(X), B, grid, rtol=rtol, atol=atol, method=ode_method, options=ode_options
-        )
+        try:
+            trajectory = odeint(
+                lambda _, X: operator.matmul(X), B, grid, rtol=rtol, atol=atol, method=ode_method, options=ode_options
+            )
+        except AssertionError as error:
+            # torchdiffeq signals a step-size underflow (a stiff or blowing-up flow) by assert.
+            raise RuntimeError(
+                f"torchdiffeq {ode_method} failed ({error}) at rtol={rtol:g}, atol={atol:g}: the system is too stiff "
+                "or its flow blows up for this dtype; use method='krylov', float64 or a looser tolerance"
+            ) from None
         for index, value in zip(sweep.indices, trajectory[1:]):
             result[index] = value
     info = ExpmInfo("ode", tol, matvecs=operator.matvecs, accepted_steps=None, rejected_steps=None)
