@@ -354,3 +354,15 @@ def test_krylov_agrees_with_dopri5_on_covariant_derivative(mesh):
     difference = torch.linalg.vector_norm(krylov - ode, dim=1) / torch.linalg.vector_norm(ode, dim=1).amax(0)
     assert float(difference.max()) <= 1e-8
     assert info.error_estimate <= 2e-10
+
+
+@pytest.mark.parametrize("method", ["krylov", "taylor", "dense"])
+def test_overflow_warns_instead_of_returning_silent_infinities(method):
+    from torchflow.expm import ExpmOverflowWarning
+
+    A = torch.diag(torch.tensor([800.0, -1.0], dtype=torch.float64))
+    B = torch.ones(2, 1, dtype=torch.float64)
+    # exp(800) is beyond float64: no method can return a right answer here.
+    with pytest.warns(ExpmOverflowWarning, match="NaN or inf entries or no finite error estimate"):
+        result, info = expm_multiply(A, B, 1.0, method=method, return_info=True)
+    assert info.error_estimate == float("inf")

@@ -32,6 +32,7 @@ solve per grid interval on Aᵀ plus forward solves for X at the quadrature node
 the outputs and O(len(t)) further n × k vectors. Only first derivatives: backward with
 ``create_graph=True`` (double backward) raises a RuntimeError.
 """
+import math
 import warnings
 
 import torch
@@ -120,11 +121,13 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, return_info=False, **op
         result, info = METHODS[method](problem, tolerance, **options)
     # One reduction instead of an elementwise test: the sum is finite iff every entry is
     # (short of entries near the largest float, which count as an overflow too).
-    if not bool(torch.isfinite(result.sum())):
+    estimate = info.error_estimate
+    if not bool(torch.isfinite(result.sum())) or (estimate is not None and not math.isfinite(estimate)):
         info.error_estimate = float("inf")
         warnings.warn(
             f"expm_multiply ({method}, {str(problem.dtype).replace('torch.', '')}): the result has NaN or inf "
-            "entries: exp(tA)B overflowed (|A| is large and its flow grows; on meshes, slivers or folds). "
+            "entries or no finite error estimate: exp(tA)B overflowed (|A| is large and its flow grows; "
+            "on meshes, slivers or folds). "
             "Use float64, shorter times, or repair the mesh.",
             ExpmOverflowWarning,
             stacklevel=2,
