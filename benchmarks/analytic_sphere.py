@@ -13,9 +13,7 @@ builds the pattern too.
 """
 import argparse
 import platform
-import statistics
 import sys
-import time
 from datetime import date
 from pathlib import Path
 
@@ -24,22 +22,15 @@ import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).resolve().parent)]
 from torchflow import CovariantDerivative, fields, flowlines, meshes  # noqa: E402
 from torchflow.metrics import error_curve, sample_errors  # noqa: E402
 from torchflow.viz.plots import plot_error_curves  # noqa: E402
 
+from experiments.common import median_time  # noqa: E402
+
 THRESHOLDS = np.logspace(-5, -1.5, 60)
 CASES = {"grad Z": fields.sphere.height_gradient, "J grad Z": fields.sphere.height_rotation}
-
-
-def median_time(function, repeats):
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), result
 
 
 def run_level(level, repeats, n_samples=30):

@@ -33,3 +33,14 @@ def random_tangent_field(mesh, *, seed=0):
     v = torch.randn(mesh.n_faces, 3, generator=generator, dtype=torch.float64).to(mesh.dtype)
     normals = mesh.face_normals
     return v - (v * normals).sum(1, keepdim=True) * normals
+
+
+class MatrixFree:
+    """A linear operator known only through ``.shape`` and ``matmul`` (for matrix-free tests)."""
+
+    def __init__(self, matrix):
+        self.matrix = matrix
+        self.shape = matrix.shape
+
+    def matmul(self, X):
+        return self.matrix @ X

@@ -15,6 +15,7 @@ import scipy.linalg
 import scipy.sparse
 import torch
 
+from helpers import MatrixFree
 from torchflow.expm import METHODS, ExpmInfo, expm_multiply
 
 SLACK = 2.0
@@ -113,19 +114,8 @@ def _as_format(A, fmt, dtype):
     if fmt == "coo":
         return dense.to_sparse_coo()
     if fmt == "operator":
-        return _MatrixFree(dense)
+        return MatrixFree(dense)
     raise KeyError(fmt)
-
-
-class _MatrixFree:
-    """A linear operator known only through its products."""
-
-    def __init__(self, matrix):
-        self.matrix = matrix
-        self.shape = matrix.shape
-
-    def matmul(self, X):
-        return self.matrix @ X
 
 
 def _reference(A, B, times):
@@ -320,7 +310,7 @@ def test_dense_refuses_large_n():
 
 
 def test_device_mismatch_is_reported():
-    class OnOtherDevice(_MatrixFree):
+    class OnOtherDevice(MatrixFree):
         device = torch.device("meta")
 
     with pytest.raises(ValueError, match="A is on meta but B is on cpu"):

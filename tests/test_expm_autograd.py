@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import MatrixFree
 from torchflow import fields, flowlines, meshes
 from torchflow.expm import METHODS, expm_multiply
 from torchflow.expm.adjoint import quadrature_rule
@@ -172,21 +173,12 @@ def test_csr_tensor_gradient_on_the_pattern():
     torch.testing.assert_close(values.grad, expected, rtol=1e-12, atol=1e-12)
 
 
-class _MatrixFree:
-    def __init__(self, matrix):
-        self.matrix = matrix
-        self.shape = matrix.shape
-
-    def matmul(self, X):
-        return self.matrix @ X
-
-
 def test_matrix_free_operator_gets_B_and_t_gradients():
     A = _matrix("random")
     B = torch.randn(8, 2, dtype=torch.float64, requires_grad=True)
     times = torch.tensor([-0.5, 0.0, 0.7], dtype=torch.float64, requires_grad=True)
     W = torch.randn(3, 8, 2, dtype=torch.float64)
-    Y = expm_multiply(_MatrixFree(A), B, times, tol=TOL)
+    Y = expm_multiply(MatrixFree(A), B, times, tol=TOL)
     got = torch.autograd.grad((W * Y).sum(), (B, times))
     expected = _reference_gradients(A, B, times, W)[1:]
     for g, e in zip(got, expected):

@@ -1,0 +1,24 @@
+"""The benchmarks' smallest runs: they must keep working (their numbers live in benchmarks/RESULTS.md)."""
+import importlib.util
+from pathlib import Path
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_analytic_sphere_smallest_run(tmp_path):
+    rows = load("analytic_sphere").main(["--levels", "2", "--repeats", "1", "--out", str(tmp_path)])
+    assert rows[0]["n_vertices"] == 162 and rows[0]["grad Z"]["max"] < 2e-2
+    assert (tmp_path / "analytic_sphere.png").stat().st_size > 0
+    assert "| 162 |" in (tmp_path / "analytic_sphere.md").read_text()
+
+
+def test_bench_operators_smallest_run():
+    table = load("bench_operators").main(["--levels", "2", "--repeats", "1"])
+    assert "| 162 |" in table
