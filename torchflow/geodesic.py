@@ -24,17 +24,11 @@ import scipy.sparse.linalg
 import torch
 
 from .operators import cotan_laplacian, div, grad
+from .operators._sparse import to_scipy
 
 __all__ = ["heat_geodesic"]
 
 _CACHE = weakref.WeakKeyDictionary()
-
-
-def _to_scipy(matrix):
-    matrix = matrix.detach().cpu()
-    return scipy.sparse.csr_matrix(
-        (matrix.values().numpy(), matrix.col_indices().numpy(), matrix.crow_indices().numpy()), shape=matrix.shape
-    )
 
 
 class _HeatSolver:
@@ -48,9 +42,9 @@ class _HeatSolver:
         used_set[self.used] = True
         self.labels = mesh.component_labels.cpu().numpy()
         self.mass = scipy.sparse.diags(mass[self.used])
-        self.laplacian = _to_scipy(cotan_laplacian(mesh))[self.used][:, self.used].tocsc()
-        self.grad = _to_scipy(grad(mesh))[:, self.used]
-        self.div = _to_scipy(div(mesh))[self.used]
+        self.laplacian = to_scipy(cotan_laplacian(mesh))[self.used][:, self.used].tocsc()
+        self.grad = to_scipy(grad(mesh))[:, self.used]
+        self.div = to_scipy(div(mesh))[self.used]
         labels = self.labels[self.used]
         # The first referenced vertex of each component is pinned to remove the constants.
         _, pinned = np.unique(labels, return_index=True)

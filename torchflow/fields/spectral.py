@@ -17,16 +17,10 @@ import scipy.sparse.linalg
 import torch
 
 from ..operators import cotan_laplacian, grad
+from ..operators._sparse import to_scipy
 from .basic import normalize
 
 _EIGEN_CACHE = weakref.WeakKeyDictionary()
-
-
-def _to_scipy(matrix):
-    matrix = matrix.detach().cpu()
-    return scipy.sparse.csr_matrix(
-        (matrix.values().numpy(), matrix.col_indices().numpy(), matrix.crow_indices().numpy()), shape=matrix.shape
-    )
 
 
 def laplace_beltrami_eigenpairs(mesh, k):
@@ -45,7 +39,7 @@ def laplace_beltrami_eigenpairs(mesh, k):
         mass = mesh.vertex_areas.detach().cpu().numpy()
         # Unreferenced vertices have no mass and no row: solve on the others, embed zeros.
         used = np.flatnonzero(mass > 0)
-        L = _to_scipy(cotan_laplacian(mesh))[used][:, used]
+        L = to_scipy(cotan_laplacian(mesh))[used][:, used]
         M = scipy.sparse.diags(mass[used])
         # Shift slightly below 0 so the factorisation of L − σM is non-singular.
         sigma = -1e-8 * float(L.diagonal().max() / mass.max())

@@ -76,3 +76,13 @@ def face_corner_csr(faces, values, n_vertices, *, transpose=False):
     if transpose:
         return csr_from_triplets(vertex_cols, face_rows, values.reshape(-1), (n_vertices, 3 * n_faces))
     return csr_from_triplets(face_rows, vertex_cols, values.reshape(-1), (3 * n_faces, n_vertices))
+
+
+def to_scipy(matrix):
+    """A torch sparse CSR matrix as a ``scipy.sparse.csr_matrix`` on the CPU (for precomputation)."""
+    import scipy.sparse
+
+    matrix = matrix.detach().cpu()
+    return scipy.sparse.csr_matrix(
+        (matrix.values().numpy(), matrix.col_indices().numpy(), matrix.crow_indices().numpy()), shape=matrix.shape
+    )
