@@ -91,9 +91,9 @@ class _Arnoldi:
         an integer orthogonalises once against the last ``window`` vectors only.
         """
         j = self.size
-        # CSR products want a contiguous (n, k) operand; the basis is stored column-major
-        # (k, m+1, n) so that projections and updates are plain batched GEMVs.
-        w = self.operator.matmul(self.V[:, j, :].T.contiguous()).T.contiguous().unsqueeze(1)  # (k, 1, n)
+        # The basis is stored column-major (k, m+1, n) so that projections and updates are
+        # plain batched GEMVs; the product takes the k rows as they lie.
+        w = self.operator.matmul_rows(self.V[:, j, :]).unsqueeze(1)  # (k, 1, n)
         first = 0 if window is None else max(0, j + 1 - window)
         basis = self.V[:, first:j + 1, :]
         coefficients = torch.bmm(basis, w.transpose(1, 2))
