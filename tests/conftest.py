@@ -1,6 +1,16 @@
 import pytest
+import torch
 
 from helpers import bumpy_sphere
+
+
+@pytest.fixture(scope="module")
+def single_thread():
+    """One torch thread for a test module of tiny matrices: threads only add overhead there."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture

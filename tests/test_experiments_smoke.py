@@ -4,8 +4,9 @@ from pathlib import Path
 
 import pytest
 
+from helpers import SHARED_MESHES
+
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "benchmarks" / "experiments"
-SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 
 # name -> (extra arguments that make the run smaller still, outputs, shared meshes it needs)
 CASES = {

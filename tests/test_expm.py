@@ -15,22 +15,15 @@ import scipy.linalg
 import scipy.sparse
 import torch
 
-from helpers import MatrixFree
+from helpers import SHARED_MESHES, MatrixFree
 from torchflow.expm import METHODS, ExpmInfo, expm_multiply
 
 SLACK = 2.0
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    # The matrices here are tiny: threads only add overhead on the shared 2-core machine.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 ESTIMATE_FACTOR = 2.0
-SHARED_MESHES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "meshes")
 METHOD_SETTINGS = {
     "krylov-auto": ("krylov", {}),
     "krylov-full": ("krylov", {"orth": "full"}),
@@ -327,8 +320,8 @@ def _bench_module():
 
 def _mesh_cases():
     cases = [pytest.param(642, id="icosphere642")]
-    bunny = os.path.join(SHARED_MESHES, "bunny.obj")
-    marks = [] if os.path.exists(bunny) else [pytest.mark.skip(reason=f"shared mesh {bunny} not present")]
+    bunny = SHARED_MESHES / "bunny.obj"
+    marks = [] if bunny.is_file() else [pytest.mark.skip(reason=f"shared mesh {bunny} not present")]
     cases.append(pytest.param("bunny.obj", id="bunny", marks=marks))
     return cases
 

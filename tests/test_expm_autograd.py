@@ -26,13 +26,7 @@ GRIDS = {
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    # Tiny matrices: threads only add overhead on the shared machine.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _matrix(name):
