@@ -44,6 +44,7 @@ from .info import ExpmInfo
 from .krylov import expm_multiply_krylov
 from .ode import expm_multiply_ode
 from .taylor import expm_multiply_taylor
+from .workspace import release_workspace
 
 METHODS = {
     "krylov": expm_multiply_krylov,
@@ -63,7 +64,9 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, return_info=False, **op
         accepting (n, k) tensors; COO is converted to CSR once.
     B : (n,) or (n, k) tensor
         Same dtype (float32 or float64) and device as A. The k columns are advanced
-        together: one product with A per step serves all of them.
+        together: one product with A per step serves all of them (``"krylov"`` builds
+        one basis shared by the k columns; it keeps that buffer for the next call,
+        see :func:`release_workspace`).
     t : float or 1-D sequence/tensor of times
         Any strictly monotone grid, increasing or decreasing, negative times allowed,
         not necessarily containing 0. A tensor must have A's dtype and device. The grid
@@ -140,4 +143,4 @@ class ExpmOverflowWarning(RuntimeWarning):
     """exp(tA)B overflowed: the result holds NaN or inf entries."""
 
 
-__all__ = ["METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "ExpmOverflowWarning", "expm_multiply"]
+__all__ = ["METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "ExpmOverflowWarning", "expm_multiply", "release_workspace"]

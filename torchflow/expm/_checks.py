@@ -67,20 +67,6 @@ class Operator:
             return self.A.matmul(X)
         return self.A @ X
 
-    def matmul_rows(self, rows):
-        """(A @ rowsᵀ)ᵀ for rows of shape (k, n), returned as a contiguous (k, n); counts one product.
-
-        For a sparse A, k sparse matrix–vector products on the contiguous rows beat one
-        product with an (n, k) operand that must first be transposed into place (and back).
-        """
-        if self.kind == "sparse":
-            self.matvecs += 1
-            return torch.stack([torch.mv(self.A, row) for row in rows])
-        if self.kind == "dense":
-            self.matvecs += 1
-            return rows @ self.A.T
-        return self.matmul(rows.T.contiguous()).T.contiguous()
-
     def values(self):
         """The stored entries (for finiteness checks), or None for a matrix-free operator."""
         if self.kind == "sparse":

@@ -1,44 +1,54 @@
-r"""Krylov (Arnoldi) time stepping for X(t) = exp(tA) B with dense output.
+r"""Krylov (global Arnoldi) time stepping for X(t) = exp(tA) B with dense output.
 
-For one column b (β = ‖b‖) the Arnoldi recurrence builds a basis V_m = [v_1 … v_m],
-v_1 = b / β, and a Hessenberg matrix H_m with
+The k columns of B share one basis of n × k blocks (global Arnoldi, Jbilou et al.):
+with the inner product ⟨X, Y⟩_w = Σ_c w_c ⟨X_c, Y_c⟩ and β = ‖B‖_w, the recurrence
+builds blocks V_1 = B / β, V_2, … and a scalar Hessenberg matrix H_m with
 
-    A V_m = V_m H_m + h_{m+1,m} v_{m+1} e_mᵀ,
+    A [V_1 … V_m] = [V_1 … V_m] (H_m ⊗ I_k) + h_{m+1,m} V_{m+1} (e_mᵀ ⊗ I_k),
 
 and every time s of a step [0, h] is read off the same basis:
 
-    exp(sA) b ≈ β V_m exp(s H_m) e_1.
+    exp(sA) B ≈ β Σ_i [exp(s H_m) e_1]_i V_i,
 
-The residual of this approximation is r(s) = β h_{m+1,m} (e_mᵀ exp(s H_m) e_1) v_{m+1} and
-its error obeys e(h) = ∫_0^h exp((h − s)A) r(s) ds, so with ‖exp(sA)‖ ≤ 1
+one scalar polynomial in A for all columns, as the Taylor series of exp(sA)B is. Its
+residual is β h_{m+1,m} (e_mᵀ exp(s H_m) e_1) V_{m+1} and the error obeys
+e(h) = ∫_0^h exp((h − s)A) r(s) ds, so with ‖exp(sA)‖ ≤ 1
 
-    ‖e(h)‖ ≲ err(h) = β |h_{m+1,m} e_mᵀ ∫_0^h exp(s H_m) e_1 ds| = β |[exp(h Ĥ)]_{m+1,1}|,
+    ‖e(h)‖_w ≲ err(h) = β |h_{m+1,m} e_mᵀ ∫_0^h exp(s H_m) e_1 ds| = β |[exp(h Ĥ)]_{m+1,1}|,
     Ĥ = [[H_m, 0], [h_{m+1,m} e_mᵀ, 0]]   ((m+1) × (m+1)),
 
 one small exponential that yields the coefficients exp(h H_m) e_1 and the estimate
-together.  The relation above holds for whatever basis the recurrence produced,
-orthogonal or not, so the estimate stays valid under incomplete orthogonalisation;
-what non-orthogonality can spoil is rounding in the sum β V_m y (cancellation when
-Σ|y_i| ≫ ‖V_m y‖), which is estimated and added, and which makes ``orth="auto"`` fall
-back to full Gram–Schmidt.
+together, and column c errs by at most err(h) / √w_c. The relation above holds for
+whatever basis the recurrence produced, orthogonal or not, so the estimate stays valid
+under incomplete orthogonalisation; what non-orthogonality can spoil is rounding in the
+sum Σ y_i V_i (cancellation when Σ|y_i| ≫ ‖Σ y_i V_i‖), which is estimated and added,
+and which makes ``orth="auto"`` fall back to full Gram–Schmidt.
+
+Why a shared basis: per-column bases (the first design, (k, m+1, n)) need k sparse
+matrix–vector products per step and batched small exponentials; the shared basis needs
+one sparse × (n, k) product, one exponential, contiguous dot products, and its dense
+output is a single GEMM written straight into the (len(t), n, k) result. At |V| = 163842
+(k = 3, tol 1e-8) it takes the same 44 products and runs in 0.20 s instead of 0.34 s
+(benchmarks/RESULTS.md).
 
 Design (after Expokit's ``expv``, Niesen & Wright's ``phipm`` and KIOPS):
 
-* the k columns of B have independent bases stored together as a (k, m+1, n) buffer
-  with (k, m+1, m) Hessenbergs, so one product with A advances all columns and every
-  projection is one batched matrix product;
+* the weights w_c put every column on the scale of the largest (see
+  ``_Stepper._spread``), so the one weighted tolerance meets the per-column one;
 * the Krylov size adapts: the basis grows until the step to the end of the sweep meets
-  the tolerance, checked every ``check_every`` vectors (a host sync there only), up to
+  the tolerance, checked every ``check_every`` blocks (a host sync there only), up to
   ``m_max``; then the step size adapts on that same basis — a rejected step size costs
   one small exponential, never a product;
-* all requested times inside an accepted step come from one batched small exponential
-  and one product V_m · Y;
-* Hessenbergs and their exponentials are float64 even for float32 A and B;
-* happy breakdown (h_{j+1,j} ≤ 100 ε ‖A‖) zeroes the next vector of that column, which
-  leaves an exactly invariant leading block in H, so no per-iteration sync is needed.
+* all requested times inside an accepted step come from one small exponential and one
+  product of the coefficients with the basis;
+* the Hessenberg matrix and its exponentials are float64 even for float32 A and B;
+* happy breakdown (h_{j+1,j} ≤ 100 ε times the largest Hessenberg entry so far) zeroes
+  the next block, which leaves an exactly invariant leading block in H;
+* the basis lives in a pooled buffer (:mod:`.workspace`) reused by the next call.
 """
 import torch
 
+from . import workspace
 from .info import ExpmInfo
 
 ORTHOGONALIZATIONS = ("auto", "full", "incomplete")
@@ -52,100 +62,117 @@ _EPS64 = torch.finfo(torch.float64).eps
 
 
 class _Arnoldi:
-    """Batched Arnoldi recurrence for k independent columns.
+    """Global Arnoldi recurrence: one basis of (n, k) blocks shared by the k columns.
 
     Parameters
     ----------
     operator : Operator
     m_max : int
-        Largest basis size; the buffers hold m_max + 1 vectors.
+        Largest basis size; the buffer holds m_max + 1 blocks.
     k : int
         Number of columns.
-    anorm : 0-d float64 tensor or None
-        ‖A‖ (any norm) for the breakdown threshold; None for a matrix-free operator,
-        where the largest Hessenberg entry seen so far stands in for it.
+    buffer : 1-D tensor of at least (m_max + 1)·n·k elements, optional
+        Storage for the basis (see :mod:`.workspace`); a new one by default.
+
+    The breakdown threshold is relative to the largest Hessenberg entry seen so far, a
+    lower estimate of ‖A‖ that costs no pass over A.
     """
 
-    def __init__(self, operator, m_max, k, anorm):
+    def __init__(self, operator, m_max, k, buffer=None):
         self.operator = operator
         self.dtype = operator.dtype
-        self.V = torch.empty((k, m_max + 1, operator.n), dtype=self.dtype, device=operator.device)
-        self.H = torch.zeros((k, m_max + 1, m_max), dtype=torch.float64, device=operator.device)
-        self.anorm = anorm
+        shape = (m_max + 1, operator.n, k)
+        if buffer is None:
+            buffer = torch.empty(shape[0] * shape[1] * shape[2], dtype=self.dtype, device=operator.device)
+        self.buffer = buffer
+        self.V = buffer[: shape[0] * shape[1] * shape[2]].view(shape)
+        self.H = torch.zeros((m_max + 1, m_max), dtype=torch.float64, device=operator.device)
         self.scale_seen = torch.zeros((), dtype=torch.float64, device=operator.device)
         self.breakdown_factor = 100 * torch.finfo(self.dtype).eps
 
-    def start(self, X, beta):
-        """Reset the basis to v_1 = X / β (columns with β = 0 stay zero and count as broken down)."""
+    def start(self, X, weights):
+        """Reset the basis to V_1 = X / β, β = ‖X‖_w; returns β (0-d float64).
+
+        ``weights`` (k,) float64 define the inner product ⟨X, Y⟩_w = Σ_c w_c ⟨X_c, Y_c⟩;
+        None is the plain Frobenius product (every weight 1), which saves a pass per block.
+        """
+        self.weights = None if weights is None else weights.to(self.dtype)
+        self.root_weights = None if weights is None else weights.sqrt()
+        beta = self.norm(X)
         inverse = torch.where(beta > 0, 1 / beta.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
-        self.V[:, 0, :] = (X * inverse.to(self.dtype)).T
+        torch.mul(X, inverse.to(self.dtype), out=self.V[0])
         self.H.zero_()
         self.size = 0
         self.broken = beta == 0
+        return beta
+
+    def norm(self, X):
+        """‖X‖_w (0-d float64) for X of shape (n, k)."""
+        if self.weights is None:
+            return torch.linalg.vector_norm(X).to(torch.float64)
+        columns = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+        return torch.linalg.vector_norm(columns * self.root_weights)
+
+    def _dual(self, w):
+        """The flat vector whose plain dot product with a flat block is ⟨block, w⟩_w."""
+        return (w if self.weights is None else w * self.weights).view(-1)
 
     def extend(self, window):
-        """Add one vector to every column's basis.
+        """Add one block to the basis.
 
         ``window=None`` orthogonalises against the whole basis with classical Gram–Schmidt
         run twice (CGS2: the second pass restores what cancellation lost in the first);
-        an integer orthogonalises once against the last ``window`` vectors only.
+        an integer orthogonalises once against the last ``window`` blocks only.
         """
         j = self.size
-        # The basis is stored column-major (k, m+1, n) so that projections and updates are
-        # plain batched GEMVs; the product takes the k rows as they lie.
-        w = self.operator.matmul_rows(self.V[:, j, :]).unsqueeze(1)  # (k, 1, n)
+        n, k = self.V.shape[1:]
+        w = self.operator.matmul(self.V[j])
         first = 0 if window is None else max(0, j + 1 - window)
-        basis = self.V[:, first:j + 1, :]
-        coefficients = torch.bmm(basis, w.transpose(1, 2))
-        w.baddbmm_(coefficients.transpose(1, 2), basis, alpha=-1)
+        basis = self.V[first:j + 1].view(j + 1 - first, n * k)
+        flat = w.view(n * k)
+        coefficients = basis @ self._dual(w)
+        flat.addmv_(basis.T, coefficients, alpha=-1)
         if window is None:
-            correction = torch.bmm(basis, w.transpose(1, 2))
-            w.baddbmm_(correction.transpose(1, 2), basis, alpha=-1)
+            correction = basis @ self._dual(w)
+            flat.addmv_(basis.T, correction, alpha=-1)
             coefficients = coefficients + correction
-        coefficients = coefficients.squeeze(2).to(torch.float64)
-        w = w.squeeze(1)
-        norm = torch.linalg.vector_norm(w, dim=1).to(torch.float64)
-        if self.anorm is None:
-            self.scale_seen = torch.maximum(self.scale_seen, torch.maximum(coefficients.abs().max(), norm.max()))
-            anorm = self.scale_seen
-        else:
-            anorm = self.anorm
-        self.broken = self.broken | (norm <= self.breakdown_factor * anorm)
+        coefficients = coefficients.to(torch.float64)
+        norm = self.norm(w)
+        self.scale_seen = torch.maximum(self.scale_seen, torch.maximum(coefficients.abs().max(), norm))
+        self.broken = self.broken | (norm <= self.breakdown_factor * self.scale_seen)
         norm = torch.where(self.broken, 0.0, norm)
-        self.H[:, first:j + 1, j] = coefficients
-        self.H[:, j + 1, j] = norm
+        self.H[first:j + 1, j] = coefficients
+        self.H[j + 1, j] = norm
         inverse = torch.where(self.broken, 0.0, 1 / norm.clamp_min(torch.finfo(torch.float64).tiny))
-        torch.mul(w, inverse.to(self.dtype).unsqueeze(1), out=self.V[:, j + 1, :])
+        torch.mul(w, inverse.to(self.dtype), out=self.V[j + 1])
         self.size = j + 1
 
     def exponentials(self, sign, steps):
-        """exp(sign·s·Ĥ)[:, 0] for every s in ``steps``: (len(steps), k, size + 1) float64.
+        """exp(sign·s·Ĥ)[:, 0] for every s in ``steps``: (len(steps), size + 1) float64.
 
         Entries [..., :size] are the coefficients y(s) = exp(s H) e_1, entry [..., size]
         is h_{m+1,m} e_mᵀ ∫_0^s exp(u H) e_1 du (see the module docstring).
         """
         m = self.size
-        k = self.H.shape[0]
-        augmented = self.H.new_zeros((k, m + 1, m + 1))
-        augmented[:, :m, :m] = self.H[:, :m, :m]
-        augmented[:, m, m - 1] = self.H[:, m, m - 1]
+        augmented = self.H.new_zeros((m + 1, m + 1))
+        augmented[:m, :m] = self.H[:m, :m]
+        augmented[m, m - 1] = self.H[m, m - 1]
         scales = torch.tensor(steps, dtype=torch.float64, device=self.H.device) * sign
-        return torch.linalg.matrix_exp(scales[:, None, None, None] * augmented)[..., 0]
+        return torch.linalg.matrix_exp(scales[:, None, None] * augmented)[..., 0]
 
     def hessenberg_norm(self):
-        """‖H_m‖₁ per column (k,), a lower estimate of ‖A‖₁ on the Krylov space."""
-        return self.H[:, : self.size + 1, : self.size].abs().sum(1).amax(1)
+        """‖H_m‖₁ (0-d), a lower estimate of ‖A‖₁ on the Krylov space."""
+        return self.H[: self.size + 1, : self.size].abs().sum(0).max()
 
-    def combine(self, coefficients):
-        """Y · V_m for Y of shape (k, q, m ≤ size): (k, q, n) in the working dtype."""
-        return torch.bmm(coefficients.to(self.dtype), self.V[:, :coefficients.shape[2], :])
-
-
-def _norm_estimate(operator):
-    """‖A‖₁ for a stored matrix (breakdown scale), None for a matrix-free operator."""
-    if operator.kind == "operator":
-        return None
-    return operator.shifted_norm1(0.0).to(torch.float64)
+    def combine(self, coefficients, out=None):
+        """Σ_i y_i V_i for Y of shape (q, m ≤ size): (q, n, k) in the working dtype."""
+        q, m = coefficients.shape
+        n, k = self.V.shape[1:]
+        basis = self.V[:m].view(m, n * k)
+        if out is None:
+            return (coefficients.to(self.dtype) @ basis).view(q, n, k)
+        torch.mm(coefficients.to(self.dtype), basis, out=out.view(q, n * k))
+        return out
 
 
 def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2, check_every=4):
@@ -194,10 +221,14 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
     info = ExpmInfo("krylov", tol, orthogonalization="full" if full else "incomplete")
     estimates = torch.zeros(len(problem.times), dtype=torch.float64)
     if n and k and problem.sweeps:
-        arnoldi = _Arnoldi(operator, min(int(m_max), n), k, _norm_estimate(operator))
+        size = min(int(m_max), n)
+        arnoldi = _Arnoldi(operator, size, k, workspace.take((size + 1) * n * k, operator.dtype, operator.device))
         stepper = _Stepper(arnoldi, tol, orth, int(orth_window), int(check_every), info)
-        for sweep in problem.sweeps:
-            stepper.run(sweep, problem.B, result, estimates)
+        try:
+            for sweep in problem.sweeps:
+                stepper.run(sweep, problem.B, result, estimates)
+        finally:
+            workspace.give(arnoldi.buffer)
     info.matvecs = operator.matvecs
     info.error_estimates = estimates
     info.error_estimate = float(estimates.max()) if len(estimates) else 0.0
@@ -205,7 +236,11 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
 
 
 class _Stepper:
-    """Time stepping along one sweep; holds the orthogonalisation mode, which ``auto`` may change."""
+    """Time stepping along one sweep; holds the orthogonalisation mode, which ``auto`` may change.
+
+    Error bookkeeping is per column: a bound e in the weighted norm of a step bounds
+    column c by e · spread_c, spread_c = 1 / √w_c (see :meth:`_weights`).
+    """
 
     def __init__(self, arnoldi, tol, orth, window, check_every, info):
         self.arnoldi = arnoldi
@@ -216,8 +251,13 @@ class _Stepper:
         self.info = info
         self.eps = torch.finfo(arnoldi.dtype).eps
 
-    def run(self, sweep, B, result, estimates):
-        """Advance X from X(0) = B through ``sweep.times`` and write every output."""
+    def run(self, sweep, B, result, estimates, on_step=None):
+        """Advance X from X(0) = B through ``sweep.times`` and write every output.
+
+        ``on_step(arnoldi, start, step, beta)``, if given, is called after every accepted
+        step while its basis is in place: the step covers |t| ∈ [start, start + step]
+        with X(start + s) ≈ β Σ_i [exp(sign·s·H) e_1]_i V_i.
+        """
         arnoldi = self.arnoldi
         X = B
         length = sweep.times[-1]
@@ -226,10 +266,11 @@ class _Stepper:
         reference = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
         accumulated = torch.zeros_like(reference)
         while position < len(sweep.times):
-            beta = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
-            reference = torch.maximum(reference, beta)
+            norms = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+            reference = torch.maximum(reference, norms)
+            self.spread = self._spread(reference, norms)
             remaining = length - tau
-            step, local_error = self._step(X, beta, reference, remaining, length, sweep.sign)
+            step, local_error, beta = self._step(X, reference, remaining, length, sweep.sign)
             final = step == remaining
             count = position
             while count < len(sweep.times) and (final or sweep.times[count] - tau <= step):
@@ -238,55 +279,79 @@ class _Stepper:
             if not offsets or offsets[-1] != step:
                 offsets.append(step)
             m = arnoldi.size
-            coefficients = arnoldi.exponentials(sweep.sign, offsets)[..., :m] * beta[:, None]  # (q, k, m)
-            # Rounding: ε Σ|β y_i| from summing β V_m y (the v_i are unit vectors), which
+            coefficients = arnoldi.exponentials(sweep.sign, offsets)[:, :m] * beta  # (q, m)
+            # Rounding: ε Σ|β y_i| from summing β Σ y_i V_i (unit blocks), which
             # cancellation in a non-orthogonal basis inflates, plus ε₆₄ h‖H‖₁ Σ|β y_i| from
             # the float64 exponential of h H.
-            cancellation = self.eps * coefficients.abs().sum(2).max(0).values
+            mass = coefficients.abs().sum(1).max()
+            cancellation = self.eps * mass * self.spread
             if self.may_fall_back and self.window is not None and bool(
                 (cancellation > 0.1 * self.tol * reference).any()
             ):
                 self._fall_back()
                 continue  # redo the step with full orthogonalisation
             outputs = [sweep.indices[p] for p in range(position, count)]
-            X, dropped, largest = self._combine(coefficients, reference, result, outputs)
+            X, dropped = self._combine(coefficients, reference, result, outputs)
             self.info.accepted_steps += 1
             self.info.krylov_sizes.append(m)
-            rounding = cancellation + _EPS64 * step * arnoldi.hessenberg_norm() * coefficients.abs().sum(2).max(0).values
+            if on_step is not None:
+                on_step(arnoldi, tau, step, beta)
+            rounding = cancellation + _EPS64 * step * arnoldi.hessenberg_norm() * mass * self.spread
             accumulated = accumulated + local_error + rounding + dropped
-            reference = torch.maximum(reference, largest)
+            reference = torch.maximum(reference, torch.linalg.vector_norm(X, dim=0).to(torch.float64))
             estimates[outputs] = float((accumulated / reference.clamp_min(torch.finfo(torch.float64).tiny)).max())
             position = count
             tau = length if final else tau + step
 
-    def _combine(self, coefficients, reference, result, outputs):
-        """Write β V_m y(s) of the output offsets into ``result[outputs]``.
+    def _spread(self, reference, norms):
+        """spread_c = 1 / √w_c (k,) of the step's inner product, 0 for a zero column.
 
-        Returns the value at the last offset (the step's end, (n, k)), the error (k,)
-        of truncating y and the largest column norms (k,) among the values; truncation: early offsets need few basis vectors (y_i(s) decays like
-        (s‖A‖)^i / i!), so coefficients below 1e-2·tol·‖X‖_ref are dropped from the tail
-        and the offsets, in chunks, use only the leading vectors they need; the dropped
-        mass bounds the truncation error.
+        The weights w_c = (max ref / ref_c)² put every column on the scale of the
+        largest, so one tolerance on the weighted norm meets the per-column relative
+        tolerance. Columns within a factor 4 of the largest keep weight 1 (the plain
+        product; a bound at most 4 times tighter than needed costs about one block);
+        columns below ε of the largest are weighted as if at ε (their bound is then
+        looser, and so reported). A column that is zero at the step's start stays zero
+        in the shared basis and gets no weight.
         """
-        q, k, m = coefficients.shape
-        threshold = 1e-2 * self.tol * reference
-        significant = (coefficients.abs() > threshold[None, :, None]).any(1)  # (q, m)
+        largest = reference.max()
+        if largest == 0:
+            return torch.zeros_like(reference)
+        spread = torch.clamp(reference, min=float(self.eps * largest)) / largest
+        spread = torch.where(spread >= 0.25, 1.0, spread)
+        return torch.where(norms > 0, spread, 0.0)
+
+    def _combine(self, coefficients, reference, result, outputs):
+        """Write β Σ_i y_i V_i of the output offsets into ``result[outputs]``.
+
+        Returns the value at the last offset (the step's end, (n, k)) and the error (k,)
+        of truncating y. Truncation: early offsets need few basis blocks (y_i(s) decays
+        like (s‖A‖)^i / i!), so coefficients below 1e-2·tol·‖X‖_ref (the smallest column
+        in weighted units) are dropped from the tail and the offsets, in chunks, use only
+        the leading blocks they need; the dropped mass bounds the truncation error.
+        """
+        q, m = coefficients.shape
+        live = self.spread > 0
+        scale = (reference[live] / self.spread[live]).min() if bool(live.any()) else reference.new_ones(())
+        significant = coefficients.abs() > 1e-2 * self.tol * scale
         positions = torch.arange(1, m + 1, device=coefficients.device)
         lengths = (significant * positions).max(1).values.clamp_min(1).tolist()
         kept = torch.zeros((q, m), dtype=torch.bool, device=coefficients.device)
-        largest = torch.zeros_like(reference)
         for start in range(0, q, _CHUNK):
             stop = min(q, start + _CHUNK)
             size = max(lengths[start:stop])
             kept[start:stop, :size] = True
-            values = self.arnoldi.combine(coefficients[start:stop, :, :size].transpose(0, 1)).permute(1, 2, 0)
-            norms = torch.linalg.vector_norm(values, dim=1).amax(0).to(torch.float64)
-            largest = torch.maximum(largest, norms)
             written = outputs[start:stop]
-            if written:
-                result[written] = values[: len(written)]
-        dropped = torch.where(kept[:, None, :], 0.0, coefficients.abs()).sum(2).max(0).values
-        return values[-1], dropped, largest
+            block = coefficients[start:stop, :size]
+            if len(written) == stop - start and written == list(range(written[0], written[0] + len(written))):
+                # Consecutive outputs: the product lands in the result directly.
+                values = self.arnoldi.combine(block, out=result[written[0]:written[-1] + 1])
+            else:
+                values = self.arnoldi.combine(block)
+                if written:
+                    result[written] = values[: len(written)]
+        dropped = torch.where(kept, 0.0, coefficients.abs()).sum(1).max() * self.spread
+        return values[-1], dropped
 
     def _fall_back(self):
         self.window = None
@@ -294,25 +359,28 @@ class _Stepper:
         self.info.orthogonalization = "full"
         self.info.rejected_steps += 1
 
-    def _step(self, X, beta, reference, remaining, length, sign):
-        """Build a basis at X and choose the step; returns (h, local error per column).
+    def _step(self, X, reference, remaining, length, sign):
+        """Build a basis at X and choose the step; returns (h, local error per column, β).
 
         The basis grows until the step ``remaining`` (to the end of the sweep) meets the
-        tolerance tol·‖X‖_ref·h/length per column, or the basis is full; a full basis
-        then takes the largest step it can, found by shrinking h on that basis.
+        tolerance tol·‖X_c‖_ref·h/length for every column c, or the basis is full; a full
+        basis then takes the largest step it can, found by shrinking h on that basis.
         """
         arnoldi = self.arnoldi
-        capacity = arnoldi.V.shape[1] - 1
-        arnoldi.start(X, beta)
+        capacity = arnoldi.V.shape[0] - 1
+        weights = torch.where(self.spread > 0, 1 / self.spread.clamp_min(torch.finfo(torch.float64).tiny) ** 2, 0.0)
+        if bool(((self.spread == 0) | (self.spread == 1)).all()):
+            weights = None  # zero columns stay zero whatever their weight
+        beta = arnoldi.start(X, weights)
         per_unit_time = self.tol * reference / length
         while True:
             arnoldi.extend(self.window)
             m = arnoldi.size
             if m % self.check_every and m < capacity:
                 continue
-            if bool(arnoldi.broken.all()):
-                # Invariant subspace found for every column: the step is exact at any length.
-                return remaining, self._local_error(sign, remaining, beta)
+            if bool(arnoldi.broken):
+                # Invariant subspace found: the step is exact at any length.
+                return remaining, self._local_error(sign, remaining, beta), beta
             local_error = self._local_error(sign, remaining, beta)
             excess = self._excess(local_error, per_unit_time * remaining)
             if excess <= 1 or m == capacity:
@@ -330,11 +398,11 @@ class _Stepper:
                 )
             local_error = self._local_error(sign, step, beta)
             excess = self._excess(local_error, per_unit_time * step)
-        return step, local_error
+        return step, local_error, beta
 
     def _local_error(self, sign, step, beta):
         """Estimated error (k,) of the current basis over a step of length ``step``."""
-        return beta * self.arnoldi.exponentials(sign, [step])[0, :, -1].abs()
+        return beta * self.arnoldi.exponentials(sign, [step])[0, -1].abs() * self.spread
 
     @staticmethod
     def _excess(local_error, allowance):
