@@ -40,7 +40,10 @@ def test_flow_default_samples_and_float32(sphere):
     v = fields.random_lb_field(sphere, k=10, seed=0)
     out32 = Flow(mesh32, 0.1, 4)(v.float())
     assert out32.dtype == torch.float32
-    torch.testing.assert_close(out32.double(), Flow(sphere, 0.1, 4)(v), rtol=0, atol=1e-5)
+    out64 = Flow(sphere, 0.1, 4)(v)
+    # expm_multiply's float32 contract: per column, error ≤ tol (1e-5) × the column's norm.
+    relative = torch.linalg.vector_norm(out32.double() - out64, dim=1) / torch.linalg.vector_norm(out64, dim=1)
+    assert relative.max() <= 2e-5
     layer = Flow(sphere, 0.1, 4).float()
     assert layer(v.float()).dtype == torch.float32
 

@@ -243,6 +243,15 @@ def make_problem(A, B, t):
     return Problem(operator, matrix_B, times, sweeps, zero_indices, scalar, vector_B)
 
 
+def trusted_problem(operator, B, times):
+    """A :class:`Problem` from an Operator, an (n, k) B and float times that were validated before.
+
+    For the adjoint's own solves: no pass over A or B, no checks.
+    """
+    sweeps, zero_indices = _sweeps(times)
+    return Problem(operator, B, list(times), sweeps, zero_indices, False, False)
+
+
 def default_tol(dtype, tol: Optional[float]):
     """The documented per-dtype default, or a checked user value."""
     if tol is None:

@@ -7,47 +7,52 @@ from its last time back to 0 with the adjoint
 
     λ(σ) = Σ_{τ_j ≥ σ} exp(s (τ_j − σ) Aᵀ) G_j,     y(σ) = exp(s σ A) B,
 
-stepping between consecutive grid times with the same solver on Aᵀ and injecting G_j at
-τ_j; then
+and then
 
 * ∂B = Σ_sweeps λ(0) + Σ_{t_i = 0} G_i;
 * ∂t_i = ⟨G_i, A Y_i⟩;
-* ∂A = Σ_sweeps s ∫_0^{τ_last} λ(σ) y(σ)ᵀ dσ, by composite Gauss–Legendre quadrature on
-  every interval [τ_{j−1}, τ_j] (τ_0 = 0), kept on A's sparsity pattern for a CSR A.
+* ∂A = Σ_sweeps s ∫_0^{τ_last} λ(σ) y(σ)ᵀ dσ, kept on A's sparsity pattern for a CSR A.
 
-Each λ step is one solver call on Aᵀ from λ(τ_j) with outputs at the interval's nodes
-σ = τ_j − u (u over the node offsets, a set symmetric about h/2) and at u = h, which is
-λ(τ_{j−1}); y at the nodes comes from forward calls on A started at the saved outputs, one
-call for a chunk of consecutive intervals, and each chunk's λ yᵀ is summed in one
-sampled product.
+λ paths. λ jumps by G_j at every τ_j with G_j ≠ 0 and is smooth between: one solver call
+on Aᵀ (a *path*) carries it from one such injection down to the next (or to 0), and
+nothing is computed beyond the last nonzero G_j, so a loss on the last output alone
+costs one path over the whole sweep.
 
-Quadrature order. With Ã = A − μI (μ = tr A / n; the shift cancels in λ yᵀ) and
-ρ = max(‖Ã‖₁, ‖Ã‖_∞) ≥ ‖Ã‖₂, the 2Q-th derivative of λ(σ) y(σ)ᵀ is bounded by
-(2ρ)^{2Q} max ‖λ‖‖y‖, so Q Gauss nodes on a piece of length η err by at most
+∂A, Krylov forward (the default). The forward keeps its steps (a
+:class:`~.krylov.Trajectory`: the last basis of each sweep, the start block of every
+step), and each λ path is a Krylov solve that keeps its own. On a piece where y and λ
+each come from one basis, y = Σ_i c_i(σ) V_i and λ = Σ_l d_l(σ) W_l with coefficient
+vectors that follow small linear recurrences, and ∫ d cᵀ dσ is one Van Loan exponential
+(see :class:`_KrylovIntegral`): the integral is exact up to the Krylov tolerance, without
+quadrature, and costs one GEMM per λ basis and one sampled product per forward step.
+
+∂A, other methods. Composite Gauss–Legendre quadrature on every grid interval, with y
+and λ solved at the nodes from the nearest known state (saved outputs, the path's last
+read) and one sampled product per chunk of about len(t) nodes. Quadrature order: with
+Ã = A − μI (μ = tr A / n; the shift cancels in λ yᵀ) and ρ = max(‖Ã‖₁, ‖Ã‖_∞) ≥ ‖Ã‖₂,
+the 2Q-th derivative of λ(σ) y(σ)ᵀ is bounded by (2ρ)^{2Q} max ‖λ‖‖y‖, so Q Gauss nodes
+on a piece of length η err by at most
 
     c_Q (2ρη)^{2Q} · η max ‖λ‖‖y‖,   c_Q = (Q!)⁴ / ((2Q + 1) ((2Q)!)³).
 
 Each interval is split into P equal pieces of Q nodes, the pair (P, Q ≤ 32) with the
-fewest nodes P·Q for which c_Q (2ρh/P)^{2Q} ≤ tol: the quadrature then meets the solver's
-relative tolerance (a bound: ρ overestimates the rate when λ and y are smooth, which costs
-nodes, never accuracy).
+fewest nodes P·Q for which c_Q (2ρh/P)^{2Q} ≤ tol (a bound: ρ overestimates the rate
+when λ and y are smooth, which costs nodes, never accuracy).
 
-Zero output gradients (a loss on some outputs only) are not injected: one λ call then
-spans several intervals, and nothing is computed beyond the last nonzero G_i. λ and y
-calls cover runs of consecutive intervals with at most len(t) nodes (or one interval).
-
-Memory: the saved outputs and B; y and λ at the nodes of one chunk and of the current λ
-run, with the operands of the chunk's product, a small multiple of max(len(t), one
-interval's nodes) vectors of size n × k; the solver's workspace; the gradient (nnz values
-for a CSR A). Nothing grows with the number of solver steps.
+Memory: the saved outputs and B; for a Krylov forward one basis per sweep, the start
+blocks of its steps, the current λ path's basis and Λ (the size of one forward basis);
+otherwise y and λ at the nodes of one chunk, a small multiple of len(t) blocks of n × k;
+the gradient (nnz values for a CSR A). Nothing grows with the number of Krylov products.
 """
+import bisect
 import functools
 import math
 
 import numpy as np
 import torch
 
-from ._checks import Operator, make_problem
+from ._checks import Operator, trusted_problem
+from .krylov import Trajectory, expm_multiply_krylov
 
 MAX_ORDER = 32
 
@@ -123,6 +128,13 @@ def _transposed_csr(A):
     return torch.sparse_coo_tensor(indices, A.values(), A.shape, check_invariants=False).coalesce().to_sparse_csr()
 
 
+def _trusted_operator(matrix, like):
+    """``matrix`` as an :class:`Operator` with the dtype and device of the validated ``like``."""
+    operator = Operator(matrix)
+    operator.dtype, operator.device = like.dtype, like.device
+    return operator
+
+
 class _Adjoint:
     """A (detached), Aᵀ, the rate bound ρ and the accumulated ∂A.
 
@@ -136,6 +148,7 @@ class _Adjoint:
 
     def __init__(self, operator, with_matrix):
         self.matrix = operator.A.detach() if isinstance(operator.A, torch.Tensor) else operator.A
+        self.operator = _trusted_operator(self.matrix, operator)
         self.kind = operator.kind
         self.with_matrix = with_matrix
         if self.kind == "sparse":
@@ -144,24 +157,84 @@ class _Adjoint:
             self.transposed = self.matrix.T.contiguous()
         else:
             self.transposed = _TransposedOperator(operator)
+        self.transposed_operator = _trusted_operator(self.transposed, operator)
         if with_matrix:
             self.grad = torch.zeros_like(self.matrix.values() if self.kind == "sparse" else self.matrix)
-            # ρ = max(‖Ã‖₁, ‖Ãᵀ‖₁) with the shift μ = tr(A) / n that cancels in λ yᵀ.
-            n = operator.n
-            shift = float(operator.trace()) / n if n else 0.0
-            norms = [float(Operator(M).shifted_norm1(shift)) if n else 0.0 for M in (self.matrix, self.transposed)]
-            self.rate = max(norms)
 
-    def accumulate(self, lam, y, weights):
-        """∂A += Σ_q weights_q λ_q y_qᵀ (on the pattern for a sparse A); λ, y: (N, n, k)."""
-        n = lam.shape[1]
-        weighted = (lam * weights[:, None, None]).permute(1, 0, 2).reshape(n, -1)
-        columns = y.permute(1, 0, 2).reshape(n, -1)
+    @functools.cached_property
+    def rate(self):
+        """ρ = max(‖Ã‖₁, ‖Ãᵀ‖₁), Ã = A − μI with the shift μ = tr(A) / n that cancels in λ yᵀ."""
+        n = self.operator.n
+        if not n:
+            return 0.0
+        shift = float(self.operator.trace()) / n
+        return max(float(Operator(M).shifted_norm1(shift)) for M in (self.matrix, self.transposed))
+
+    def add_product(self, left, right):
+        """∂A += left · rightᵀ (on the pattern for a sparse A); left, right: (n, K)."""
         if self.kind == "sparse":
-            # A sampled dense-dense product: only the stored entries of λ yᵀ are formed.
-            self.grad += torch.sparse.sampled_addmm(self.matrix, weighted, columns.T, beta=0.0).values()
+            # A sampled dense-dense product: only the stored entries are formed.
+            self.grad += torch.sparse.sampled_addmm(self.matrix, left, right.T, beta=0.0).values()
         else:
-            self.grad += weighted @ columns.T
+            self.grad += left @ right.T
+
+
+class _RecordedPath:
+    """exp(sign·s·M) X₀ for s on a span, read off a Krylov :class:`~.krylov.Trajectory`."""
+
+    def __init__(self, trajectory, sign):
+        self.trajectory = trajectory
+        self.sign = sign
+
+    @classmethod
+    def solve(cls, operator, X, sign, span, tol, options):
+        """Run the Krylov method from X over [0, span] (sign ±1) and keep its trajectory."""
+        trajectory = Trajectory()
+        expm_multiply_krylov(trusted_problem(operator, X, [sign * span]), tol, trajectory=trajectory, **options)
+        return cls(trajectory, sign)
+
+    def values(self, times, weights=None):
+        """(n, k, len(times)) values at |t| = ``times``, scaled by ``weights`` if given."""
+        return self.trajectory.values(self.sign, times, weights)
+
+    def release(self):
+        self.trajectory.release()
+
+
+class _SolvedPath:
+    """exp(sign·s·M) X₀ for s on a span by the forward's solver, started at the nearest known state.
+
+    For methods without a trajectory. ``anchors`` are (s, state (n, k)) pairs, sorted
+    by s; the latest value of every read becomes an anchor, so reads that move along
+    the span (as the adjoint's do) never integrate the same stretch twice.
+    """
+
+    def __init__(self, solve, operator, sign, anchors):
+        self.solve = solve
+        self.operator = operator
+        self.sign = sign
+        self.anchors = list(anchors)
+
+    def values(self, times, weights=None):
+        """(n, k, len(times)) values at |t| = ``times``, scaled by ``weights`` if given."""
+        starts = [s for s, _ in self.anchors]
+        owner = [max(0, bisect.bisect_right(starts, s) - 1) for s in times]
+        out = None
+        for number in sorted(set(owner)):
+            rows = sorted((i for i, o in enumerate(owner) if o == number), key=lambda i: times[i])
+            start, state = self.anchors[number]
+            solved = self.solve(self.operator, state, [self.sign * (times[i] - start) for i in rows])
+            if out is None:
+                out = solved.new_empty(tuple(state.shape) + (len(times),))
+            scale = [1.0 if weights is None else weights[i] for i in rows]
+            out[:, :, rows] = solved.permute(1, 2, 0) * solved.new_tensor(scale)
+            if times[rows[-1]] > start:
+                latest = times[rows[-1]]
+                self.anchors.insert(bisect.bisect_right([s for s, _ in self.anchors], latest), (latest, solved[-1]))
+        return out
+
+    def release(self):
+        """Nothing pooled to give back (the anchors are plain tensors)."""
 
 
 class _Setting:
@@ -173,66 +246,192 @@ class _Setting:
         self.tol = tol
         self.options = options
         self.info = None
+        self.trajectory = None
 
-    def solve(self, A, X, times):
-        """exp(t_i A) X for the grid ``times`` with the forward's solver: (len(times), rows, k)."""
-        return self.solver(make_problem(A, X, times), self.tol, **self.options)[0]
+    def forward(self):
+        """The forward solve; a Krylov forward also keeps its :class:`~.krylov.Trajectory`."""
+        if self.solver is expm_multiply_krylov:
+            self.trajectory = Trajectory()
+            result, self.info = self.solver(self.problem, self.tol, trajectory=self.trajectory, **self.options)
+        else:
+            result, self.info = self.solver(self.problem, self.tol, **self.options)
+        return result
+
+    def solve(self, operator, X, times):
+        """exp(t_i A) X for the grid ``times`` with the forward's solver: (len(times), rows, k).
+
+        ``operator`` is an :class:`Operator` and X an (n, k) block the forward already
+        validated, so nothing is checked again.
+        """
+        return self.solver(trusted_problem(operator, X, times), self.tol, **self.options)[0]
+
+    def path(self, operator, X, sign, span):
+        """exp(sign·s·M) X for s ∈ [0, span], M the ``operator``: a path to read values off."""
+        if self.solver is expm_multiply_krylov:
+            return _RecordedPath.solve(operator, X, sign, span, self.tol, self.options)
+        return _SolvedPath(self.solve, operator, sign, [(0.0, X)])
+
+    def integral(self, adjoint, sweep, B, Y):
+        """The ∂A accumulator of a sweep: exact on Krylov trajectories, by quadrature otherwise."""
+        if self.trajectory is not None:
+            return _KrylovIntegral(adjoint, self.trajectory, sweep.sign)
+        anchors = [(0.0, B)] + [(time, Y[index]) for time, index in zip(sweep.times, sweep.indices)]
+        y_path = _SolvedPath(self.solve, adjoint.operator, sweep.sign, anchors)
+        return _NodeQuadrature(adjoint, y_path, sweep.sign, self.tol, max(len(self.problem.times), 1))
 
     def sweep(self, adjoint, sweep, G, Y, B, injected):
         """λ(0) of one sweep (n, k); adds the sweep's share of ∂A to ``adjoint.grad``.
 
         ``injected[i]`` tells whether G_i ≠ 0: λ is zero beyond the last injection, and
-        one solver call carries it across grid times without one.
+        one λ path carries it from an injection down to the next one.
         """
         sign = sweep.sign
         starts = [0.0] + sweep.times[:-1]
-        lengths = [end - start for start, end in zip(starts, sweep.times)]
-        lam = torch.zeros_like(B)
-        active = [i for i in range(len(lengths)) if injected[sweep.indices[i]]]
-        if not active:
-            return lam
-        empty = (np.zeros(0), np.zeros(0))
-        rules = [quadrature_rule(adjoint.rate * h, self.tol) if adjoint.with_matrix else empty for h in lengths]
-        budget = len(self.problem.times)
+        here = [injected[index] for index in sweep.indices]
+        if not any(here):
+            return torch.zeros_like(B)
+        integral = self.integral(adjoint, sweep, B, Y) if adjoint.with_matrix else None
+        lam_path = anchor = None
+        last = max(i for i, flag in enumerate(here) if flag)
+        for i in range(last, -1, -1):
+            if here[i]:
+                lam = G[sweep.indices[i]]
+                if lam_path is not None:
+                    if integral is not None:
+                        integral.close(lam_path)  # before the read below may rebuild another of its bases
+                    lam = lam + lam_path.values([anchor - sweep.times[i]])[..., 0]
+                    lam_path.release()
+                first = i
+                while first > 0 and not here[first - 1]:
+                    first -= 1
+                anchor = sweep.times[i]
+                lam_path = self.path(adjoint.transposed_operator, lam, sign, anchor - starts[first])
+                if integral is not None:
+                    integral.add(lam_path, anchor, [(starts[j], sweep.times[j]) for j in range(i, first - 1, -1)])
+        if integral is not None:
+            integral.finish()
+        result = lam_path.values([anchor])[..., 0]
+        lam_path.release()
+        return result
 
-        def extent(last, may_cross):
-            """First interval of a run ending at ``last``: ≤ ``budget`` nodes (or one interval)."""
-            first, count = last, len(rules[last][0])
-            while first > 0 and may_cross(first - 1) and count + len(rules[first - 1][0]) <= budget:
-                first -= 1
-                count += len(rules[first][0])
-            return first
 
-        lam_nodes, y_nodes = {}, {}
-        for i in range(active[-1], -1, -1):
-            if i not in lam_nodes:
-                lam = lam + G[sweep.indices[i]]
-                first = extent(i, lambda j: not injected[sweep.indices[j]])
-                # Offsets u = τ_i − σ, ascending; the node set is symmetric, so interval j's
-                # nodes read (τ_i − τ_j) + h_j x in reverse order of σ.
-                end = sweep.times[i]
-                run = range(i, first - 1, -1)
-                offsets = [sign * (end - sweep.times[j] + lengths[j] * x) for j in run for x in rules[j][0]]
-                out = self.solve(adjoint.transposed, lam, offsets + [sign * (end - starts[first])])
-                lam = out[-1]
-                parts = torch.split(out[:-1], [len(rules[j][0]) for j in run])
-                lam_nodes.update(zip(run, (part.flip(0) for part in parts)))
-            if not adjoint.with_matrix:
-                continue
-            if i not in y_nodes:
-                chunk = range(extent(i, lambda j: True), i + 1)
-                offsets = [sign * (starts[j] - starts[chunk[0]] + lengths[j] * x) for j in chunk for x in rules[j][0]]
-                out = self.solve(adjoint.matrix, Y[sweep.indices[chunk[0] - 1]] if chunk[0] else B, offsets)
-                y_nodes.update(zip(chunk, torch.split(out, [len(rules[j][0]) for j in chunk])))
-            if i == chunk[0]:
-                # One sampled product for the whole chunk: its cost is mostly per call.
-                weights = np.concatenate([sign * lengths[j] * rules[j][1] for j in chunk])
-                adjoint.accumulate(
-                    torch.cat([lam_nodes.pop(j) for j in chunk]),
-                    torch.cat([y_nodes.pop(j) for j in chunk]),
-                    torch.as_tensor(weights, dtype=B.dtype, device=B.device),
-                )
-        return lam
+class _KrylovIntegral:
+    """s ∫ λ(σ) y(σ)ᵀ dσ of one sweep, exactly on the Krylov paths of y and λ.
+
+    On a piece [a, b] inside one forward step (basis V, y(σ) = Σ_i c_i(σ) V_i) and one
+    λ step (basis W, λ(σ) = Σ_l d_l(σ) W_l) both coefficient vectors follow linear
+    recurrences, c(σ) = exp(s(σ − a)H) c(a) and d(σ) = exp(s(b − σ)H_λ) d(b), so
+
+        ∫_a^b d(σ) c(σ)ᵀ dσ = top-right block of exp((b − a) [[s H_λ, d(b) c(a)ᵀ], [0, s Hᵀ]])
+
+    (Van Loan), one small exponential and no quadrature. Then Λ_i += Σ_l M_li W_l, one
+    GEMM, and when the walk leaves a forward step, ∂A += s Σ_i Λ_i V_iᵀ on the pattern in
+    one sampled product. Memory: Λ, the size of one forward basis.
+    """
+
+    def __init__(self, adjoint, trajectory, sign):
+        self.adjoint = adjoint
+        self.trajectory = trajectory
+        self.sign = sign
+        self.step = None
+        self.accumulated = None
+        # Integrals against one λ basis add up before its GEMM: [path, step number, W, Σ M].
+        self.current = None
+
+    def add(self, lam_path, anchor, intervals):
+        """Add the grid intervals (low, high), descending, where λ(σ) = lam_path at u = anchor − σ.
+
+        λ is smooth across them (no injection), so their union is integrated at once.
+        """
+        sign = self.sign
+        for number, a, b in self.trajectory.pieces(sign, intervals[-1][0], intervals[0][1]):
+            if number != self.step:
+                self._flush()
+                self.step = number
+            forward = self.trajectory.steps[sign][number]
+            for lam_number, u_low, u_high in lam_path.trajectory.pieces(sign, anchor - b, anchor - a):
+                if self.current is None or self.current[0] is not lam_path or self.current[1] != lam_number:
+                    self._retire()
+                    step, W = lam_path.trajectory.basis(sign, lam_number)
+                    self.current = [lam_path, lam_number, W, forward.H.new_zeros((step.size, forward.size))]
+                step = lam_path.trajectory.steps[sign][lam_number]
+                d = step.coefficients(sign, u_low - step.start)
+                piece_low, piece_high = anchor - u_high, anchor - u_low
+                c = forward.coefficients(sign, piece_low - forward.start)
+                size, lam_size = len(c), len(d)
+                block = c.new_zeros((lam_size + size, lam_size + size))
+                block[:lam_size, :lam_size] = sign * step.H
+                block[:lam_size, lam_size:] = torch.outer(d, c)
+                block[lam_size:, lam_size:] = sign * forward.H.T
+                self.current[3] += torch.linalg.matrix_exp((piece_high - piece_low) * block)[:lam_size, lam_size:]
+
+    def close(self, lam_path):
+        """Use up the integrals against ``lam_path`` before its basis is released."""
+        if self.current is not None and self.current[0] is lam_path:
+            self._retire()
+
+    def _retire(self):
+        """Λ += Mᵀ W for the current λ basis (one GEMM)."""
+        if self.current is None:
+            return
+        _, _, W, integral = self.current
+        self.current = None
+        if self.accumulated is None:
+            self.accumulated = W.new_zeros((integral.shape[1],) + tuple(W.shape[1:]))
+        self.accumulated.view(integral.shape[1], -1).addmm_(integral.T.to(W.dtype), W.reshape(len(W), -1))
+
+    def _flush(self):
+        """∂A += s Σ_i Λ_i V_iᵀ for the forward step the walk leaves (one sampled product)."""
+        self._retire()
+        if self.accumulated is None:
+            return
+        _, V = self.trajectory.basis(self.sign, self.step)
+        size, n, k = V.shape
+        left = self.accumulated.permute(1, 2, 0).reshape(n, k * size) * self.sign
+        right = V.permute(1, 2, 0).reshape(n, k * size)
+        self.adjoint.add_product(left, right)
+        self.accumulated = None
+
+    def finish(self):
+        self._flush()
+
+
+class _NodeQuadrature:
+    """s ∫ λ(σ) y(σ)ᵀ dσ of one sweep by Gauss–Legendre nodes (see :func:`quadrature_rule`).
+
+    For methods without a trajectory: y and λ are read at the nodes of consecutive
+    intervals in chunks of about ``budget`` nodes, one sampled product per chunk.
+    """
+
+    def __init__(self, adjoint, y_path, sign, tol, budget):
+        self.adjoint = adjoint
+        self.y_path = y_path
+        self.sign = sign
+        self.tol = tol
+        self.budget = budget
+        self.chunk = []
+
+    def add(self, lam_path, anchor, intervals):
+        """Add the grid intervals (low, high), descending, where λ(σ) = lam_path at u = anchor − σ."""
+        for low, high in intervals:
+            nodes, weights = quadrature_rule(self.adjoint.rate * (high - low), self.tol)
+            sigmas = (low + (high - low) * nodes).tolist()
+            lam = lam_path.values([anchor - sigma for sigma in sigmas], (self.sign * (high - low) * weights).tolist())
+            self.chunk.append((lam, sigmas))
+            if sum(len(part) for _, part in self.chunk) >= self.budget:
+                self.finish()
+
+    def close(self, lam_path):
+        """Nothing to do: a solved path stays readable after its release."""
+
+    def finish(self):
+        if not self.chunk:
+            return
+        lam = torch.cat([block for block, _ in self.chunk], dim=2)
+        y = self.y_path.values([sigma for _, part in self.chunk for sigma in part])
+        n = lam.shape[0]
+        self.adjoint.add_product(lam.reshape(n, -1), y.reshape(n, -1))
+        self.chunk = []
 
 
 class _ExpmMultiply(torch.autograd.Function):
@@ -244,7 +443,7 @@ class _ExpmMultiply(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, setting, matrix, B, times):
-        result, setting.info = setting.solver(setting.problem, setting.tol, **setting.options)
+        result = setting.forward()
         ctx.setting = setting
         ctx.save_for_backward(B, result)
         return result
@@ -275,6 +474,8 @@ class _ExpmMultiply(torch.autograd.Function):
             injected = G.reshape(len(G), -1).ne(0).any(1).tolist()
             for sweep in problem.sweeps:
                 grad_B += setting.sweep(adjoint, sweep, G, Y, B, injected)
+            if setting.trajectory is not None:
+                setting.trajectory.release()
             if need_matrix:
                 grad_matrix = adjoint.grad
         return None, grad_matrix, grad_B if need_B else None, grad_t

@@ -36,7 +36,8 @@ Design (after Expokit's ``expv``, Niesen & Wright's ``phipm`` and KIOPS):
 * the weights w_c put every column on the scale of the largest (see
   ``_Stepper._spread``), so the one weighted tolerance meets the per-column one;
 * the Krylov size adapts: the basis grows until the step to the end of the sweep meets
-  the tolerance, checked every ``check_every`` blocks (a host sync there only), up to
+  the tolerance, checked every ``check_every`` blocks (a host sync there only), and
+  after every block once the estimate is within a factor 1000 of the target, up to
   ``m_max``; then the step size adapts on that same basis — a rejected step size costs
   one small exponential, never a product;
 * all requested times inside an accepted step come from one small exponential and one
@@ -46,6 +47,10 @@ Design (after Expokit's ``expv``, Niesen & Wright's ``phipm`` and KIOPS):
   the next block, which leaves an exactly invariant leading block in H;
 * the basis lives in a pooled buffer (:mod:`.workspace`) reused by the next call.
 """
+import bisect
+from dataclasses import dataclass
+from typing import Optional
+
 import torch
 
 from . import workspace
@@ -56,6 +61,8 @@ ORTHOGONALIZATIONS = ("auto", "full", "incomplete")
 # Step-size search on a fixed basis: safety factor and the bounds of one shrink.
 _SAFETY = 0.9
 _MIN_SHRINK = 0.05
+# Error / allowance below which the basis is checked after every block (see _Stepper._step).
+_CLOSE = 1e3
 # Output times combined per basis product (see _Stepper._combine).
 _CHUNK = 8
 _EPS64 = torch.finfo(torch.float64).eps
@@ -81,6 +88,7 @@ class _Arnoldi:
     def __init__(self, operator, m_max, k, buffer=None):
         self.operator = operator
         self.dtype = operator.dtype
+        self.m_max, self.n, self.k = m_max, operator.n, k
         shape = (m_max + 1, operator.n, k)
         if buffer is None:
             buffer = torch.empty(shape[0] * shape[1] * shape[2], dtype=self.dtype, device=operator.device)
@@ -96,6 +104,7 @@ class _Arnoldi:
         ``weights`` (k,) float64 define the inner product ⟨X, Y⟩_w = Σ_c w_c ⟨X_c, Y_c⟩;
         None is the plain Frobenius product (every weight 1), which saves a pass per block.
         """
+        self.start_weights = weights
         self.weights = None if weights is None else weights.to(self.dtype)
         self.root_weights = None if weights is None else weights.sqrt()
         beta = self.norm(X)
@@ -174,8 +183,14 @@ class _Arnoldi:
         torch.mm(coefficients.to(self.dtype), basis, out=out.view(q, n * k))
         return out
 
+    def combine_columns(self, coefficients):
+        """The same sums, times last: (n, k, q) for Y of shape (q, m ≤ size)."""
+        q, m = coefficients.shape
+        n, k = self.V.shape[1:]
+        return (self.V[:m].view(m, n * k).T @ coefficients.to(self.dtype).T).view(n, k, q)
 
-def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2, check_every=4):
+
+def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2, check_every=4, trajectory=None):
     """exp(t_i A) B for every t_i of the grid by adaptive Krylov steps with dense output.
 
     Parameters
@@ -197,7 +212,11 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
     orth_window : int
         Vectors kept in the incomplete recurrence (2 is the three-term recurrence).
     check_every : int
-        Basis vectors between convergence checks (each check is one host sync).
+        Basis blocks between convergence checks while the estimate is more than 1000
+        times the target (each check is one small exponential and one host sync);
+        closer than that, every block is checked.
+    trajectory : Trajectory, optional
+        Filled with the accepted steps (for the adjoint, see :class:`Trajectory`).
 
     Returns
     -------
@@ -222,13 +241,23 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
     estimates = torch.zeros(len(problem.times), dtype=torch.float64)
     if n and k and problem.sweeps:
         size = min(int(m_max), n)
-        arnoldi = _Arnoldi(operator, size, k, workspace.take((size + 1) * n * k, operator.dtype, operator.device))
-        stepper = _Stepper(arnoldi, tol, orth, int(orth_window), int(check_every), info)
+
+        def new_arnoldi():
+            return _Arnoldi(operator, size, k, workspace.take((size + 1) * n * k, operator.dtype, operator.device))
+
+        stepper = _Stepper(new_arnoldi(), tol, orth, int(orth_window), int(check_every), info)
         try:
-            for sweep in problem.sweeps:
-                stepper.run(sweep, problem.B, result, estimates)
+            for number, sweep in enumerate(problem.sweeps):
+                if trajectory is None:
+                    stepper.run(sweep, problem.B, result, estimates)
+                    continue
+                if number:
+                    stepper.arnoldi = new_arnoldi()  # the trajectory keeps the previous sweep's basis
+                stepper.run(sweep, problem.B, result, estimates, on_step=trajectory.recorder(sweep.sign))
+                trajectory.keep(sweep.sign, stepper.arnoldi)
         finally:
-            workspace.give(arnoldi.buffer)
+            if trajectory is None:
+                workspace.give(stepper.arnoldi.buffer)
     info.matvecs = operator.matvecs
     info.error_estimates = estimates
     info.error_estimate = float(estimates.max()) if len(estimates) else 0.0
@@ -254,9 +283,10 @@ class _Stepper:
     def run(self, sweep, B, result, estimates, on_step=None):
         """Advance X from X(0) = B through ``sweep.times`` and write every output.
 
-        ``on_step(arnoldi, start, step, beta)``, if given, is called after every accepted
-        step while its basis is in place: the step covers |t| ∈ [start, start + step]
-        with X(start + s) ≈ β Σ_i [exp(sign·s·H) e_1]_i V_i.
+        ``on_step(arnoldi, start, step, beta, X, window)``, if given, is called after
+        every accepted step while its basis is in place: the step covers
+        |t| ∈ [start, start + step], with X(start + s) ≈ β Σ_i [exp(sign·s·H) e_1]_i V_i
+        built from the block X by ``window``.
         """
         arnoldi = self.arnoldi
         X = B
@@ -291,11 +321,11 @@ class _Stepper:
                 self._fall_back()
                 continue  # redo the step with full orthogonalisation
             outputs = [sweep.indices[p] for p in range(position, count)]
+            if on_step is not None:
+                on_step(arnoldi, tau, step, beta, X, self.window)
             X, dropped = self._combine(coefficients, reference, result, outputs)
             self.info.accepted_steps += 1
             self.info.krylov_sizes.append(m)
-            if on_step is not None:
-                on_step(arnoldi, tau, step, beta)
             rounding = cancellation + _EPS64 * step * arnoldi.hessenberg_norm() * mass * self.spread
             accumulated = accumulated + local_error + rounding + dropped
             reference = torch.maximum(reference, torch.linalg.vector_norm(X, dim=0).to(torch.float64))
@@ -373,10 +403,11 @@ class _Stepper:
             weights = None  # zero columns stay zero whatever their weight
         beta = arnoldi.start(X, weights)
         per_unit_time = self.tol * reference / length
+        next_check = self.check_every
         while True:
             arnoldi.extend(self.window)
             m = arnoldi.size
-            if m % self.check_every and m < capacity:
+            if m < next_check and m < capacity:
                 continue
             if bool(arnoldi.broken):
                 # Invariant subspace found: the step is exact at any length.
@@ -385,6 +416,8 @@ class _Stepper:
             excess = self._excess(local_error, per_unit_time * remaining)
             if excess <= 1 or m == capacity:
                 break
+            # Close to the target the error falls by a large factor per block: check each one.
+            next_check = m + (1 if excess < _CLOSE else self.check_every)
         step = remaining
         while excess > 1:
             self.info.rejected_steps += 1
@@ -409,3 +442,120 @@ class _Stepper:
         """max over columns of error / allowance (0 for columns with nothing to resolve)."""
         ratio = torch.where(allowance > 0, local_error / allowance.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
         return float(ratio.max())
+
+
+@dataclass
+class _Step:
+    """One accepted step: |t| ∈ [start, start + length], basis of ``size`` blocks from X."""
+
+    start: float
+    length: float
+    size: int
+    beta: torch.Tensor
+    X: torch.Tensor
+    weights: Optional[torch.Tensor]
+    window: Optional[int]
+    H: torch.Tensor
+
+    def coefficients(self, sign, offset):
+        """β exp(sign·offset·H) e_1 (size,) float64: X(start + offset) = Σ_i c_i V_i."""
+        return torch.linalg.matrix_exp(sign * offset * self.H)[:, 0] * self.beta
+
+
+class Trajectory:
+    """The forward's Krylov steps, so that the adjoint reads X(s) at any s of the grid's span.
+
+    Each sweep keeps its last basis in place and the start block of every step (n × k
+    each); X(s) in another step rebuilds that step's basis from its start block (its
+    products again, one step at a time), so memory is one basis per sweep plus the start
+    blocks, whatever the number of steps. :meth:`release` hands the bases back to the
+    workspace pool; later reads rebuild them.
+    """
+
+    def __init__(self):
+        self.steps = {}
+        self.arnoldis = {}
+        self.holding = {}
+
+    def recorder(self, sign):
+        """The ``on_step`` callback of :meth:`_Stepper.run` for the sweep of this sign."""
+        steps = self.steps.setdefault(sign, [])
+
+        def record(arnoldi, start, length, beta, X, window):
+            m = arnoldi.size
+            steps.append(_Step(start, length, m, beta, X.clone(), arnoldi.start_weights, window, arnoldi.H[:m, :m].clone()))
+
+        return record
+
+    def keep(self, sign, arnoldi):
+        """Hold the sweep's basis, which holds its last step."""
+        self.arnoldis[sign] = arnoldi
+        self.holding[sign] = len(self.steps[sign]) - 1
+
+    def values(self, sign, times, weights=None):
+        """X(sign·s) for every s of ``times`` (|t| on the sweep's span): (n, k, len(times)).
+
+        ``weights`` (one float per time) scale the values. The times are the last axis,
+        so that ``.view(n, k·len(times))`` is a factor of a sampled product.
+        """
+        steps = self.steps[sign]
+        starts = [step.start for step in steps]
+        owner = [max(0, bisect.bisect_right(starts, s) - 1) for s in times]
+        groups = sorted(set(owner), reverse=True)
+        out = None
+        # Latest step first: the adjoint walks backwards, so each step is rebuilt at most once.
+        for number in groups:
+            rows = [i for i, o in enumerate(owner) if o == number]
+            step = self._basis(sign, number)
+            arnoldi = self.arnoldis[sign]
+            coefficients = arnoldi.exponentials(sign, [times[i] - step.start for i in rows])[:, : step.size] * step.beta
+            if weights is not None:
+                coefficients = coefficients * coefficients.new_tensor([weights[i] for i in rows])[:, None]
+            block = arnoldi.combine_columns(coefficients)
+            if len(groups) == 1:
+                return block
+            if out is None:
+                out = block.new_empty((arnoldi.n, arnoldi.k, len(times)))
+            out[:, :, rows] = block
+        return out
+
+    def pieces(self, sign, low, high):
+        """[(step number, a, b)]: [low, high] split at the step boundaries, highest first."""
+        steps = self.steps[sign]
+        starts = [step.start for step in steps]
+        first = max(0, bisect.bisect_right(starts, low) - 1)
+        last = max(0, bisect.bisect_left(starts, high) - 1)
+        return [(number, max(low, steps[number].start), high if number == last else min(high, steps[number + 1].start))
+                for number in range(last, first - 1, -1)]
+
+    def basis(self, sign, number):
+        """(step, its basis blocks (size, n, k)), rebuilding the basis if another step holds the buffer."""
+        step = self._basis(sign, number)
+        return step, self.arnoldis[sign].V[: step.size]
+
+    def _basis(self, sign, number):
+        """The step, with its basis in the sweep's buffer (rebuilt if another step is there)."""
+        step = self.steps[sign][number]
+        if self.holding.get(sign) != number:
+            arnoldi = self.arnoldis.get(sign)
+            if arnoldi.buffer is None:
+                arnoldi = self.arnoldis[sign] = self._new_arnoldi(arnoldi)
+            arnoldi.start(step.X, step.weights)
+            for _ in range(step.size):
+                arnoldi.extend(step.window)
+            self.holding[sign] = number
+        return step
+
+    @staticmethod
+    def _new_arnoldi(released):
+        """A fresh buffer for a released Arnoldi's operator and sizes."""
+        buffer = workspace.take((released.m_max + 1) * released.n * released.k, released.dtype, released.operator.device)
+        return _Arnoldi(released.operator, released.m_max, released.k, buffer)
+
+    def release(self):
+        """Give the bases back to the workspace pool (they are rebuilt if read again)."""
+        for arnoldi in self.arnoldis.values():
+            if arnoldi.buffer is not None:
+                workspace.give(arnoldi.buffer)
+                arnoldi.buffer = arnoldi.V = None
+        self.holding.clear()
