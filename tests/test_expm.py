@@ -383,6 +383,6 @@ def test_pooled_basis_is_reused_safely_across_sizes_and_released():
     for A, B, expected in [(large, B_large, expected_large), (small, B_small, expected_small), (large, B_large, expected_large)]:
         error = torch.linalg.vector_norm(expm_multiply(A, B, 1.0) - expected, dim=0)
         assert (error <= SLACK * 1e-8 * torch.linalg.vector_norm(expected, dim=0)).all()
-    assert len(workspace._POOL) == 1
+    assert sum(len(held) for held in workspace._POOL.values()) == 1
     release_workspace()
     assert not workspace._POOL

@@ -52,6 +52,7 @@ import numpy as np
 import torch
 
 from ._checks import Operator, trusted_problem
+from . import workspace
 from .krylov import Trajectory, expm_multiply_krylov
 
 MAX_ORDER = 32
@@ -179,28 +180,6 @@ class _Adjoint:
             self.grad += left @ right.T
 
 
-class _RecordedPath:
-    """exp(sign·s·M) X₀ for s on a span, read off a Krylov :class:`~.krylov.Trajectory`."""
-
-    def __init__(self, trajectory, sign):
-        self.trajectory = trajectory
-        self.sign = sign
-
-    @classmethod
-    def solve(cls, operator, X, sign, span, tol, options):
-        """Run the Krylov method from X over [0, span] (sign ±1) and keep its trajectory."""
-        trajectory = Trajectory()
-        expm_multiply_krylov(trusted_problem(operator, X, [sign * span]), tol, trajectory=trajectory, **options)
-        return cls(trajectory, sign)
-
-    def values(self, times, weights=None):
-        """(n, k, len(times)) values at |t| = ``times``, scaled by ``weights`` if given."""
-        return self.trajectory.values(self.sign, times, weights)
-
-    def release(self):
-        self.trajectory.release()
-
-
 class _SolvedPath:
     """exp(sign·s·M) X₀ for s on a span by the forward's solver, started at the nearest known state.
 
@@ -233,9 +212,6 @@ class _SolvedPath:
                 self.anchors.insert(bisect.bisect_right([s for s, _ in self.anchors], latest), (latest, solved[-1]))
         return out
 
-    def release(self):
-        """Nothing pooled to give back (the anchors are plain tensors)."""
-
 
 class _Setting:
     """What the Function needs besides tensors: the validated problem and the solver call."""
@@ -252,24 +228,19 @@ class _Setting:
         """The forward solve; a Krylov forward also keeps its :class:`~.krylov.Trajectory`."""
         if self.solver is expm_multiply_krylov:
             self.trajectory = Trajectory()
-            result, self.info = self.solver(self.problem, self.tol, trajectory=self.trajectory, **self.options)
+            result, self.info = self.solver(self.problem, self.tol, observer=self.trajectory, **self.options)
         else:
             result, self.info = self.solver(self.problem, self.tol, **self.options)
         return result
 
-    def solve(self, operator, X, times):
+    def solve(self, operator, X, times, observer=None):
         """exp(t_i A) X for the grid ``times`` with the forward's solver: (len(times), rows, k).
 
         ``operator`` is an :class:`Operator` and X an (n, k) block the forward already
-        validated, so nothing is checked again.
+        validated, so nothing is checked again. ``observer``: see ``expm_multiply_krylov``.
         """
-        return self.solver(trusted_problem(operator, X, times), self.tol, **self.options)[0]
-
-    def path(self, operator, X, sign, span):
-        """exp(sign·s·M) X for s ∈ [0, span], M the ``operator``: a path to read values off."""
-        if self.solver is expm_multiply_krylov:
-            return _RecordedPath.solve(operator, X, sign, span, self.tol, self.options)
-        return _SolvedPath(self.solve, operator, sign, [(0.0, X)])
+        options = self.options if observer is None else dict(self.options, observer=observer)
+        return self.solver(trusted_problem(operator, X, times), self.tol, **options)[0]
 
     def integral(self, adjoint, sweep, B, Y):
         """The ∂A accumulator of a sweep: exact on Krylov trajectories, by quadrature otherwise."""
@@ -279,121 +250,119 @@ class _Setting:
         y_path = _SolvedPath(self.solve, adjoint.operator, sweep.sign, anchors)
         return _NodeQuadrature(adjoint, y_path, sweep.sign, self.tol, max(len(self.problem.times), 1))
 
+    def propagate(self, adjoint, integral, lam, sign, anchor, intervals):
+        """λ at the bottom of ``intervals`` (grid intervals (low, high), descending from
+        ``anchor``) from λ(anchor) = ``lam``, adding ∫ λ yᵀ over them to ∂A.
+
+        A Krylov solve integrates each of its steps while the basis is in place; other
+        methods read λ at the quadrature nodes off a :class:`_SolvedPath`.
+        """
+        span = anchor - intervals[-1][0]
+        operator = adjoint.transposed_operator
+        if self.trajectory is not None:
+            observer = None if integral is None else _LambdaSteps(integral, anchor)
+            return self.solve(operator, lam, [sign * span], observer)[-1]
+        path = _SolvedPath(self.solve, operator, sign, [(0.0, lam)])
+        if integral is not None:
+            integral.add(path, anchor, intervals)
+        return path.values([span])[..., 0]
+
     def sweep(self, adjoint, sweep, G, Y, B, injected):
         """λ(0) of one sweep (n, k); adds the sweep's share of ∂A to ``adjoint.grad``.
 
         ``injected[i]`` tells whether G_i ≠ 0: λ is zero beyond the last injection, and
-        one λ path carries it from an injection down to the next one.
+        one solve carries it from an injection down to the next one (or to 0).
         """
-        sign = sweep.sign
         starts = [0.0] + sweep.times[:-1]
-        here = [injected[index] for index in sweep.indices]
-        if not any(here):
+        here = [i for i, index in enumerate(sweep.indices) if injected[index]]
+        if not here:
             return torch.zeros_like(B)
         integral = self.integral(adjoint, sweep, B, Y) if adjoint.with_matrix else None
-        lam_path = anchor = None
-        last = max(i for i, flag in enumerate(here) if flag)
-        for i in range(last, -1, -1):
-            if here[i]:
-                lam = G[sweep.indices[i]]
-                if lam_path is not None:
-                    if integral is not None:
-                        integral.close(lam_path)  # before the read below may rebuild another of its bases
-                    lam = lam + lam_path.values([anchor - sweep.times[i]])[..., 0]
-                    lam_path.release()
-                first = i
-                while first > 0 and not here[first - 1]:
-                    first -= 1
-                anchor = sweep.times[i]
-                lam_path = self.path(adjoint.transposed_operator, lam, sign, anchor - starts[first])
-                if integral is not None:
-                    integral.add(lam_path, anchor, [(starts[j], sweep.times[j]) for j in range(i, first - 1, -1)])
+        lam = None
+        for i, below in zip(reversed(here), list(reversed(here))[1:] + [-1]):
+            lam = G[sweep.indices[i]] if lam is None else lam + G[sweep.indices[i]]
+            intervals = [(starts[j], sweep.times[j]) for j in range(i, below, -1)]
+            lam = self.propagate(adjoint, integral, lam, sweep.sign, sweep.times[i], intervals)
         if integral is not None:
             integral.finish()
-        result = lam_path.values([anchor])[..., 0]
-        lam_path.release()
-        return result
+        return lam
 
 
 class _KrylovIntegral:
-    """s ∫ λ(σ) y(σ)ᵀ dσ of one sweep, exactly on the Krylov paths of y and λ.
+    """s ∫ λ(σ) y(σ)ᵀ dσ of one sweep, exactly on the Krylov steps of y and λ.
 
     On a piece [a, b] inside one forward step (basis V, y(σ) = Σ_i c_i(σ) V_i) and one
     λ step (basis W, λ(σ) = Σ_l d_l(σ) W_l) both coefficient vectors follow linear
     recurrences, c(σ) = exp(s(σ − a)H) c(a) and d(σ) = exp(s(b − σ)H_λ) d(b), so
 
-        ∫_a^b d(σ) c(σ)ᵀ dσ = top-right block of exp((b − a) [[s H_λ, d(b) c(a)ᵀ], [0, s Hᵀ]])
+        M = ∫_a^b d(σ) c(σ)ᵀ dσ = top-right block of exp((b − a) [[s H_λ, d(b) c(a)ᵀ], [0, s Hᵀ]])
 
-    (Van Loan), one small exponential and no quadrature. Then Λ_i += Σ_l M_li W_l, one
-    GEMM, and when the walk leaves a forward step, ∂A += s Σ_i Λ_i V_iᵀ on the pattern in
-    one sampled product. Memory: Λ, the size of one forward basis.
+    (Van Loan), one small exponential and no quadrature. Λ_i += Σ_l M_li W_l is one GEMM
+    while W is in place (see :class:`_LambdaSteps`); when the walk has passed below a
+    forward step, ∂A += s Σ_i Λ_i V_iᵀ on the pattern in one sampled product, after one
+    transpose of V into the operand layout. Memory: one Λ (the size of a forward basis)
+    per forward step that the current λ step overlaps, and that transpose.
     """
 
     def __init__(self, adjoint, trajectory, sign):
         self.adjoint = adjoint
         self.trajectory = trajectory
         self.sign = sign
-        self.step = None
-        self.accumulated = None
-        # Integrals against one λ basis add up before its GEMM: [path, step number, W, Σ M].
-        self.current = None
+        self.accumulated = {}
 
-    def add(self, lam_path, anchor, intervals):
-        """Add the grid intervals (low, high), descending, where λ(σ) = lam_path at u = anchor − σ.
-
-        λ is smooth across them (no injection), so their union is integrated at once.
-        """
+    def add_lambda_step(self, anchor, start, length, beta, H, W):
+        """Integrate the λ step u ∈ [start, start + length] (σ = anchor − u), basis W (m, n, k)."""
         sign = self.sign
-        for number, a, b in self.trajectory.pieces(sign, intervals[-1][0], intervals[0][1]):
-            if number != self.step:
-                self._flush()
-                self.step = number
+        low, high = anchor - start - length, anchor - start
+        for number, a, b in self.trajectory.pieces(sign, low, high):
             forward = self.trajectory.steps[sign][number]
-            for lam_number, u_low, u_high in lam_path.trajectory.pieces(sign, anchor - b, anchor - a):
-                if self.current is None or self.current[0] is not lam_path or self.current[1] != lam_number:
-                    self._retire()
-                    step, W = lam_path.trajectory.basis(sign, lam_number)
-                    self.current = [lam_path, lam_number, W, forward.H.new_zeros((step.size, forward.size))]
-                step = lam_path.trajectory.steps[sign][lam_number]
-                d = step.coefficients(sign, u_low - step.start)
-                piece_low, piece_high = anchor - u_high, anchor - u_low
-                c = forward.coefficients(sign, piece_low - forward.start)
-                size, lam_size = len(c), len(d)
-                block = c.new_zeros((lam_size + size, lam_size + size))
-                block[:lam_size, :lam_size] = sign * step.H
-                block[:lam_size, lam_size:] = torch.outer(d, c)
-                block[lam_size:, lam_size:] = sign * forward.H.T
-                self.current[3] += torch.linalg.matrix_exp((piece_high - piece_low) * block)[:lam_size, lam_size:]
+            c = forward.coefficients(sign, a - forward.start)
+            d = torch.linalg.matrix_exp(sign * (anchor - b - start) * H)[:, 0] * beta
+            size, lam_size = len(c), len(d)
+            block = c.new_zeros((lam_size + size, lam_size + size))
+            block[:lam_size, :lam_size] = sign * H
+            block[:lam_size, lam_size:] = torch.outer(d, c)
+            block[lam_size:, lam_size:] = sign * forward.H.T
+            integral = torch.linalg.matrix_exp((b - a) * block)[:lam_size, lam_size:]
+            if number not in self.accumulated:
+                # Λ is kept as (n·k, m), the layout of the sampled product's operand.
+                buffer = workspace.take(W[0].numel() * size, W.dtype, W.device)
+                self.accumulated[number] = (buffer, buffer[: W[0].numel() * size].view(-1, size).zero_())
+            self.accumulated[number][1].addmm_(W.reshape(lam_size, -1).T, integral.to(W.dtype))
+        self._flush(lambda step: step.start >= low)
 
-    def close(self, lam_path):
-        """Use up the integrals against ``lam_path`` before its basis is released."""
-        if self.current is not None and self.current[0] is lam_path:
-            self._retire()
-
-    def _retire(self):
-        """Λ += Mᵀ W for the current λ basis (one GEMM)."""
-        if self.current is None:
-            return
-        _, _, W, integral = self.current
-        self.current = None
-        if self.accumulated is None:
-            self.accumulated = W.new_zeros((integral.shape[1],) + tuple(W.shape[1:]))
-        self.accumulated.view(integral.shape[1], -1).addmm_(integral.T.to(W.dtype), W.reshape(len(W), -1))
-
-    def _flush(self):
-        """∂A += s Σ_i Λ_i V_iᵀ for the forward step the walk leaves (one sampled product)."""
-        self._retire()
-        if self.accumulated is None:
-            return
-        _, V = self.trajectory.basis(self.sign, self.step)
-        size, n, k = V.shape
-        left = self.accumulated.permute(1, 2, 0).reshape(n, k * size) * self.sign
-        right = V.permute(1, 2, 0).reshape(n, k * size)
-        self.adjoint.add_product(left, right)
-        self.accumulated = None
+    def _flush(self, done):
+        """∂A += s Σ_i Λ_i V_iᵀ for the forward steps that are ``done`` (one sampled product each)."""
+        steps = self.trajectory.steps[self.sign]
+        for number in sorted(self.accumulated, reverse=True):
+            if not done(steps[number]):
+                continue
+            _, V = self.trajectory.basis(self.sign, number)
+            size, n, k = V.shape
+            buffer, accumulated = self.accumulated.pop(number)
+            scratch = workspace.take(size * n * k, V.dtype, V.device)
+            right = scratch[: size * n * k].view(n * k, size).copy_(V.reshape(size, n * k).T)
+            self.adjoint.add_product(accumulated.view(n, k * size).mul_(self.sign), right.view(n, k * size))
+            workspace.give(buffer)
+            workspace.give(scratch)
 
     def finish(self):
-        self._flush()
+        self._flush(lambda step: True)
+
+
+class _LambdaSteps:
+    """The observer of a λ solve: hands every accepted step to the integral, keeps nothing."""
+
+    def __init__(self, integral, anchor):
+        self.integral = integral
+        self.anchor = anchor
+
+    def step(self, sign, arnoldi, start, length, beta, X, window):
+        m = arnoldi.size
+        self.integral.add_lambda_step(self.anchor, start, length, beta, arnoldi.H[:m, :m], arnoldi.V[:m])
+
+    def keeps(self, sign, arnoldi):
+        return False
 
 
 class _NodeQuadrature:
@@ -420,9 +389,6 @@ class _NodeQuadrature:
             self.chunk.append((lam, sigmas))
             if sum(len(part) for _, part in self.chunk) >= self.budget:
                 self.finish()
-
-    def close(self, lam_path):
-        """Nothing to do: a solved path stays readable after its release."""
 
     def finish(self):
         if not self.chunk:

@@ -48,6 +48,7 @@ Design (after Expokit's ``expv``, Niesen & Wright's ``phipm`` and KIOPS):
 * the basis lives in a pooled buffer (:mod:`.workspace`) reused by the next call.
 """
 import bisect
+import functools
 from dataclasses import dataclass
 from typing import Optional
 
@@ -183,14 +184,8 @@ class _Arnoldi:
         torch.mm(coefficients.to(self.dtype), basis, out=out.view(q, n * k))
         return out
 
-    def combine_columns(self, coefficients):
-        """The same sums, times last: (n, k, q) for Y of shape (q, m ≤ size)."""
-        q, m = coefficients.shape
-        n, k = self.V.shape[1:]
-        return (self.V[:m].view(m, n * k).T @ coefficients.to(self.dtype).T).view(n, k, q)
 
-
-def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2, check_every=4, trajectory=None):
+def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2, check_every=4, observer=None):
     """exp(t_i A) B for every t_i of the grid by adaptive Krylov steps with dense output.
 
     Parameters
@@ -215,8 +210,11 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
         Basis blocks between convergence checks while the estimate is more than 1000
         times the target (each check is one small exponential and one host sync);
         closer than that, every block is checked.
-    trajectory : Trajectory, optional
-        Filled with the accepted steps (for the adjoint, see :class:`Trajectory`).
+    observer : object, optional
+        For the adjoint: ``observer.step(sign, arnoldi, start, step, beta, X, window)``
+        after every accepted step (see :meth:`_Stepper.run`), and
+        ``observer.keeps(sign, arnoldi)`` after every sweep, True if it keeps that
+        basis (then not returned to the pool). :class:`Trajectory` is one.
 
     Returns
     -------
@@ -241,22 +239,18 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
     estimates = torch.zeros(len(problem.times), dtype=torch.float64)
     if n and k and problem.sweeps:
         size = min(int(m_max), n)
-
-        def new_arnoldi():
-            return _Arnoldi(operator, size, k, workspace.take((size + 1) * n * k, operator.dtype, operator.device))
-
-        stepper = _Stepper(new_arnoldi(), tol, orth, int(orth_window), int(check_every), info)
+        stepper = _Stepper(operator.dtype, tol, orth, int(orth_window), int(check_every), info)
         try:
-            for number, sweep in enumerate(problem.sweeps):
-                if trajectory is None:
-                    stepper.run(sweep, problem.B, result, estimates)
-                    continue
-                if number:
-                    stepper.arnoldi = new_arnoldi()  # the trajectory keeps the previous sweep's basis
-                stepper.run(sweep, problem.B, result, estimates, on_step=trajectory.recorder(sweep.sign))
-                trajectory.keep(sweep.sign, stepper.arnoldi)
+            for sweep in problem.sweeps:
+                if stepper.arnoldi is None:
+                    buffer = workspace.take((size + 1) * n * k, operator.dtype, operator.device)
+                    stepper.arnoldi = _Arnoldi(operator, size, k, buffer)
+                on_step = None if observer is None else functools.partial(observer.step, sweep.sign)
+                stepper.run(sweep, problem.B, result, estimates, on_step=on_step)
+                if observer is not None and observer.keeps(sweep.sign, stepper.arnoldi):
+                    stepper.arnoldi = None
         finally:
-            if trajectory is None:
+            if stepper.arnoldi is not None:
                 workspace.give(stepper.arnoldi.buffer)
     info.matvecs = operator.matvecs
     info.error_estimates = estimates
@@ -271,14 +265,14 @@ class _Stepper:
     column c by e · spread_c, spread_c = 1 / √w_c (see :meth:`_weights`).
     """
 
-    def __init__(self, arnoldi, tol, orth, window, check_every, info):
-        self.arnoldi = arnoldi
+    def __init__(self, dtype, tol, orth, window, check_every, info):
+        self.arnoldi = None  # set per sweep by the caller
         self.tol = tol
         self.window = None if orth == "full" else window
         self.may_fall_back = orth == "auto"
         self.check_every = check_every
         self.info = info
-        self.eps = torch.finfo(arnoldi.dtype).eps
+        self.eps = torch.finfo(dtype).eps
 
     def run(self, sweep, B, result, estimates, on_step=None):
         """Advance X from X(0) = B through ``sweep.times`` and write every output.
@@ -477,47 +471,17 @@ class Trajectory:
         self.arnoldis = {}
         self.holding = {}
 
-    def recorder(self, sign):
-        """The ``on_step`` callback of :meth:`_Stepper.run` for the sweep of this sign."""
-        steps = self.steps.setdefault(sign, [])
+    def step(self, sign, arnoldi, start, length, beta, X, window):
+        """Record an accepted step of the sweep of this sign (the solver's observer hook)."""
+        m = arnoldi.size
+        record = _Step(start, length, m, beta, X.clone(), arnoldi.start_weights, window, arnoldi.H[:m, :m].clone())
+        self.steps.setdefault(sign, []).append(record)
 
-        def record(arnoldi, start, length, beta, X, window):
-            m = arnoldi.size
-            steps.append(_Step(start, length, m, beta, X.clone(), arnoldi.start_weights, window, arnoldi.H[:m, :m].clone()))
-
-        return record
-
-    def keep(self, sign, arnoldi):
+    def keeps(self, sign, arnoldi):
         """Hold the sweep's basis, which holds its last step."""
         self.arnoldis[sign] = arnoldi
         self.holding[sign] = len(self.steps[sign]) - 1
-
-    def values(self, sign, times, weights=None):
-        """X(sign·s) for every s of ``times`` (|t| on the sweep's span): (n, k, len(times)).
-
-        ``weights`` (one float per time) scale the values. The times are the last axis,
-        so that ``.view(n, k·len(times))`` is a factor of a sampled product.
-        """
-        steps = self.steps[sign]
-        starts = [step.start for step in steps]
-        owner = [max(0, bisect.bisect_right(starts, s) - 1) for s in times]
-        groups = sorted(set(owner), reverse=True)
-        out = None
-        # Latest step first: the adjoint walks backwards, so each step is rebuilt at most once.
-        for number in groups:
-            rows = [i for i, o in enumerate(owner) if o == number]
-            step = self._basis(sign, number)
-            arnoldi = self.arnoldis[sign]
-            coefficients = arnoldi.exponentials(sign, [times[i] - step.start for i in rows])[:, : step.size] * step.beta
-            if weights is not None:
-                coefficients = coefficients * coefficients.new_tensor([weights[i] for i in rows])[:, None]
-            block = arnoldi.combine_columns(coefficients)
-            if len(groups) == 1:
-                return block
-            if out is None:
-                out = block.new_empty((arnoldi.n, arnoldi.k, len(times)))
-            out[:, :, rows] = block
-        return out
+        return True
 
     def pieces(self, sign, low, high):
         """[(step number, a, b)]: [low, high] split at the step boundaries, highest first."""
