@@ -131,6 +131,46 @@ def test_gradients_of_a_loss_on_some_outputs(used):
         torch.testing.assert_close(g, e, rtol=1e-8, atol=1e-8 * float(e.abs().max()), msg=f"d{name}")
 
 
+@pytest.mark.parametrize("m_max", [8, 12])
+@pytest.mark.parametrize("used", ["all", "last"])
+def test_krylov_adjoint_across_many_steps_and_both_sweeps(m_max, used):
+    # Small bases force several Krylov steps per sweep, in the forward and in every λ
+    # solve: the exact integral must split pieces at both kinds of step boundaries and
+    # rebuild the forward bases it no longer holds.
+    A = _matrix("nonnormal")
+    generator = torch.Generator().manual_seed(21)
+    B = torch.randn(10, 2, dtype=torch.float64, generator=generator)
+    times = torch.tensor([1.1, 0.7, 0.2, -0.4, -0.9], dtype=torch.float64)
+    W = torch.randn(len(times), 10, 2, dtype=torch.float64, generator=generator)
+    if used == "last":
+        W[1:-1] = 0
+    expected = _reference_gradients(A, B, times, W)
+    sparse = A.to_sparse_csr()
+    values = sparse.values().clone().requires_grad_()
+    inputs = [values, B.clone().requires_grad_(), times.clone().requires_grad_()]
+    matrix = csr_tensor(sparse.crow_indices(), sparse.col_indices(), values, A.shape)
+    Y, info = expm_multiply(matrix, *inputs[1:], tol=TOL, m_max=m_max, return_info=True)
+    assert len(info.krylov_sizes) > 2
+    got = torch.autograd.grad((W * Y).sum(), inputs)
+    expected = (_pattern_entries(expected[0], sparse),) + tuple(expected[1:])
+    for name, g, e in zip("ABt", got, expected):
+        torch.testing.assert_close(g, e, rtol=1e-8, atol=1e-8 * float(e.abs().max()), msg=f"d{name}")
+
+
+def test_krylov_adjoint_in_float32_meets_its_tolerance():
+    A = _matrix("random")
+    generator = torch.Generator().manual_seed(22)
+    B = torch.randn(8, 3, dtype=torch.float64, generator=generator)
+    times = torch.linspace(0, 1, 6, dtype=torch.float64)
+    W = torch.randn(6, 8, 3, dtype=torch.float64, generator=generator)
+    expected = _reference_gradients(A, B, times, W)
+    inputs = [x.float().requires_grad_() for x in (A, B, times)]
+    got = torch.autograd.grad((W.float() * expm_multiply(*inputs)).sum(), inputs)
+    for name, g, e in zip("ABt", got, expected):
+        assert g.dtype == torch.float32
+        assert float((g.double() - e).norm() / e.norm()) <= 1e-4, f"d{name}"
+
+
 @pytest.mark.parametrize("method", ["krylov", "taylor"])
 def test_sparse_gradient_lives_on_the_pattern(method):
     dense = _matrix("sparse")

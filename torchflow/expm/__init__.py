@@ -19,18 +19,23 @@ the backward solves the adjoint problem with the same method, tol and options on
 the last time back to 0, injecting each output's gradient G_i at its time t_i:
 
 * B: ∂B = Σ_i exp(t_i Aᵀ) G_i;  t: ∂t_i = ⟨G_i, A X(t_i)⟩;
-* A: ∂A = Σ_i ∫_0^{t_i} exp((t_i − s)Aᵀ) G_i X(s)ᵀ ds by Gauss–Legendre quadrature per
-  grid interval, of an order chosen from ‖A‖·Δt so that it meets tol. A sparse CSR (or
-  COO) A gets its gradient on its own pattern only (nnz values, never an n × n matrix); a
-  dense A a dense gradient; a matrix-free operator none (gradients reach B and t only;
-  Aᵀ is applied as the vector–Jacobian product of its ``matmul``).
+* A: ∂A = Σ_i ∫_0^{t_i} exp((t_i − s)Aᵀ) G_i X(s)ᵀ ds. With ``"krylov"`` this integral
+  is exact on the Krylov bases of the forward and of the adjoint solves (one small
+  Van Loan exponential per piece, no quadrature); the other methods use Gauss–Legendre
+  quadrature per grid interval, of an order chosen from ‖A‖·Δt so that it meets tol. A
+  sparse CSR (or COO) A gets its gradient on its own pattern only (nnz values, never an
+  n × n matrix); a dense A a dense gradient; a matrix-free operator none (gradients
+  reach B and t only; Aᵀ is applied as the vector–Jacobian product of its ``matmul``).
 
 For a CSR A built from a values tensor, build it with
 ``torchflow.operators.csr_tensor`` (as ``CovariantDerivative`` does): torch's own
 ``sparse_csr_tensor`` differentiates through a dense n × n matrix. The backward costs one
-solve per grid interval on Aᵀ plus forward solves for X at the quadrature nodes; it keeps
-the outputs and O(len(t)) further n × k vectors. Only first derivatives: backward with
-``create_graph=True`` (double backward) raises a RuntimeError.
+solve on Aᵀ from every output time with a nonzero gradient down to the previous one: a
+loss on the last output alone costs about one forward solve more (backward ≈ 2× forward
+at |V| = 163842), a loss on all of 30 outputs 29 short solves (≈ 6×; benchmarks/RESULTS.md).
+Under autograd a ``"krylov"`` forward keeps its last basis per sweep until the backward.
+Only first derivatives: backward with ``create_graph=True`` (double backward) raises a
+RuntimeError.
 """
 import math
 import warnings

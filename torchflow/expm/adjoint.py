@@ -245,7 +245,7 @@ class _Setting:
     def integral(self, adjoint, sweep, B, Y):
         """The ∂A accumulator of a sweep: exact on Krylov trajectories, by quadrature otherwise."""
         if self.trajectory is not None:
-            return _KrylovIntegral(adjoint, self.trajectory, sweep.sign)
+            return _KrylovIntegral(adjoint, self.trajectory, sweep.sign, self.tol)
         anchors = [(0.0, B)] + [(time, Y[index]) for time, index in zip(sweep.times, sweep.indices)]
         y_path = _SolvedPath(self.solve, adjoint.operator, sweep.sign, anchors)
         return _NodeQuadrature(adjoint, y_path, sweep.sign, self.tol, max(len(self.problem.times), 1))
@@ -304,10 +304,11 @@ class _KrylovIntegral:
     per forward step that the current λ step overlaps, and that transpose.
     """
 
-    def __init__(self, adjoint, trajectory, sign):
+    def __init__(self, adjoint, trajectory, sign, tol):
         self.adjoint = adjoint
         self.trajectory = trajectory
         self.sign = sign
+        self.drop = 1e-2 * tol
         self.accumulated = {}
 
     def add_lambda_step(self, anchor, start, length, beta, H, W):
@@ -328,7 +329,12 @@ class _KrylovIntegral:
                 # Λ is kept as (n·k, m), the layout of the sampled product's operand.
                 buffer = workspace.take(W[0].numel() * size, W.dtype, W.device)
                 self.accumulated[number] = (buffer, buffer[: W[0].numel() * size].view(-1, size).zero_())
-            self.accumulated[number][1].addmm_(W.reshape(lam_size, -1).T, integral.to(W.dtype))
+            # Early in the forward step y needs only its leading blocks (c_i(σ) decays like
+            # (σ‖A‖)^i / i!): columns below 1e-2·tol of the largest entry are left out.
+            magnitude = integral.abs().amax(0)
+            used = int((magnitude > self.drop * magnitude.max()).nonzero().max()) + 1 if bool(magnitude.max() > 0) else 0
+            if used:
+                self.accumulated[number][1][:, :used].addmm_(W.reshape(lam_size, -1).T, integral[:, :used].to(W.dtype))
         self._flush(lambda step: step.start >= low)
 
     def _flush(self, done):

@@ -195,8 +195,12 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
     tol : float
         Relative tolerance (see :func:`~torchflow.expm.expm_multiply`).
     m_max : int, optional
-        Largest Krylov basis per step. Default 64 with incomplete orthogonalisation
-        (its cost grows like m) and 32 with full (cost ∝ m²); capped at n.
+        Largest Krylov basis per step. Default 128 with incomplete orthogonalisation
+        (its cost grows like m) and 32 with full (cost ∝ m²); capped at n. The buffer
+        is reserved for m_max + 1 blocks, but on the CPU only the blocks a step uses are
+        ever touched (and resident): at |V| = 163842 a 30-time flowline grid over
+        0.2 r_M takes one step of 44–77 blocks instead of two of ≤ 64, fewer products
+        and, under autograd, no basis to rebuild in the backward.
     orth : {"auto", "full", "incomplete"}
         ``"full"``: CGS2 against the whole basis (Arnoldi). ``"incomplete"``: one pass
         against the last ``orth_window`` vectors (a Lanczos-like short recurrence, exact
@@ -229,7 +233,7 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
         raise ValueError(f"check_every must be a positive integer, got {check_every}")
     full = orth == "full"
     if m_max is None:
-        m_max = 32 if full else 64
+        m_max = 32 if full else 128
     if int(m_max) < 1:
         raise ValueError(f"m_max must be a positive integer, got {m_max}")
     operator = problem.operator
