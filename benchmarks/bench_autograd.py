@@ -3,11 +3,13 @@
 Problem: icospheres of 10242 … 163842 vertices, v = J grad f for the smooth
 f = sin(3x) cos(2y) + z², normalized to area-weighted mean norm 1, the flowlines of the
 positions X(t_i) = exp(t_i D_v) X at 30 times on [0, 0.2 r_M], loss Σ_i ⟨W_i, X(t_i)⟩
-with fixed random W; the gradient is taken with respect to v (|F| × 3), through D_v's
-construction. Configurations:
+with fixed random W (or, for the ``loss at t_N`` rows, ⟨W_N, X(t_N)⟩ on the last output
+alone); the gradient is taken with respect to v (|F| × 3), through D_v's construction.
+Configurations:
 
 * ``torchflow``: ``expm_multiply`` (krylov) with its adjoint backward, tol 1e-8, and at
-  tol 1e-11, which needs more Krylov products (memory should not change);
+  tol 1e-11, which needs more Krylov products (memory should not change), for both
+  losses;
 * ``odeint``: torchdiffeq dopri5 (rtol 1e-7, atol 1e-9), backpropagation through the solver;
 * ``odeint_adjoint``: the same with torchdiffeq's adjoint method.
 
@@ -21,7 +23,7 @@ solve, loss) and of ``loss.backward()``. Memory: the resident set size, sampled 
 millisecond from /proc/self/statm by a thread during the untimed run, above its value
 just before the run (peak extra memory of forward + backward; torch frees large buffers
 back to the system, so the sample follows the live tensors). Gradient error: relative to
-the torchflow tol-1e-11 gradient of the same size.
+the torchflow tol-1e-11 gradient of the same size and loss.
 
 Usage::
 
@@ -51,10 +53,12 @@ FLOW_TIME = 0.2  # in units of r_M
 CONFIGURATIONS = {
     "torchflow": {"tol": 1e-8},
     "torchflow tol=1e-11": {"tol": 1e-11},
+    "torchflow, loss at t_N": {"tol": 1e-8, "loss": "last"},
+    "torchflow tol=1e-11, loss at t_N": {"tol": 1e-11, "loss": "last"},
     "odeint": {"adjoint": False},
     "odeint_adjoint": {"adjoint": True},
 }
-REFERENCE = "torchflow tol=1e-11"
+REFERENCES = {"all": "torchflow tol=1e-11", "last": "torchflow tol=1e-11, loss at t_N"}
 ODE_RTOL, ODE_ATOL = 1e-7, 1e-9
 
 
@@ -147,11 +151,13 @@ def worker(name, n_vertices, repeats, gradient_path):
     build = CovariantDerivative(mesh)
     solve = _solver(name, mesh)
 
+    last_only = CONFIGURATIONS[name].get("loss") == "last"
+
     def run():
         v = v0.clone().requires_grad_()
         start = time.perf_counter()
         Y, matvecs = solve(build(v, check=False), mesh.vertices, times)
-        loss = (weights * Y).sum()
+        loss = (weights[-1] * Y[-1]).sum() if last_only else (weights * Y).sum()
         middle = time.perf_counter()
         loss.backward()
         return middle - start, time.perf_counter() - middle, v.grad, matvecs
@@ -163,6 +169,11 @@ def worker(name, n_vertices, repeats, gradient_path):
     forward = statistics.median(t[0] for t in timings)
     backward = statistics.median(t[1] for t in timings)
     print(json.dumps({"forward": forward, "backward": backward, "memory": memory.extra, "matvecs": matvecs}))
+
+
+def _loss(name):
+    """"all" or "last": which loss a configuration differentiates."""
+    return CONFIGURATIONS[name].get("loss", "all")
 
 
 def _run_configuration(name, n_vertices, repeats, gradient_path):
@@ -187,7 +198,10 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=None, help="write the markdown table there")
     args = parser.parse_args(argv)
     sizes, repeats = ([642], 1) if args.quick else (args.sizes, args.repeats)
-    configurations = [REFERENCE] + [c for c in args.configurations if c != REFERENCE]
+    wanted = set(args.configurations)
+    # Each loss's reference runs first when any configuration with that loss is asked for.
+    references = [r for loss, r in REFERENCES.items() if any(_loss(c) == loss for c in wanted)]
+    configurations = references + [c for c in CONFIGURATIONS if c in wanted and c not in references]
 
     header = (
         "| vertices | configuration | forward (s) | backward (s) | backward / forward | peak extra memory (MB) "
@@ -204,13 +218,14 @@ def main(argv=None):
                 path = Path(scratch) / f"{n_vertices}-{name.replace(' ', '_')}.pt"
                 result = _run_configuration(name, n_vertices, repeats, path)
                 gradients[name] = torch.load(path)
-                reference = gradients[REFERENCE]
+                reference_name = REFERENCES[_loss(name)]
+                reference = gradients[reference_name]
                 error = float((gradients[name] - reference).norm() / reference.norm())
                 products = "—" if result["matvecs"] is None else str(result["matvecs"])
                 row = (
                     f"| {n_vertices} | {name} | {result['forward']:.3f} | {result['backward']:.3f} | "
                     f"{result['backward'] / result['forward']:.1f} | {result['memory'] / 2**20:.0f} | {products} | "
-                    f"{'(reference)' if name == REFERENCE else f'{error:.1e}'} |"
+                    f"{'(reference)' if name == reference_name else f'{error:.1e}'} |"
                 )
                 rows.append(row)
                 print(row, flush=True)

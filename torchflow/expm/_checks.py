@@ -67,6 +67,16 @@ class Operator:
             return self.A.matmul(X)
         return self.A @ X
 
+    def matmul_into(self, X, out):
+        """``out`` ← A @ X for X and ``out`` of shape (n, k); counts one product.
+
+        A stored A writes straight into ``out``: no new (n, k) buffer per product.
+        """
+        if self.kind == "operator":
+            return out.copy_(self.matmul(X))
+        self.matvecs += 1
+        return torch.mm(self.A, X, out=out)
+
     def values(self):
         """The stored entries (for finiteness checks), or None for a matrix-free operator."""
         if self.kind == "sparse":

@@ -261,7 +261,10 @@ class _Setting:
         operator = adjoint.transposed_operator
         if self.trajectory is not None:
             observer = None if integral is None else _LambdaSteps(integral, anchor)
-            return self.solve(operator, lam, [sign * span], observer)[-1]
+            lam = self.solve(operator, lam, [sign * span], observer)[-1]
+            if integral is not None:
+                integral.passed(intervals[-1][0])
+            return lam
         path = _SolvedPath(self.solve, operator, sign, [(0.0, lam)])
         if integral is not None:
             integral.add(path, anchor, intervals)
@@ -288,6 +291,10 @@ class _Setting:
         return lam
 
 
+# Basis blocks per sampled product when a forward step's ∂A is formed.
+_FLUSH_BLOCKS = 24
+
+
 class _KrylovIntegral:
     """s ∫ λ(σ) y(σ)ᵀ dσ of one sweep, exactly on the Krylov steps of y and λ.
 
@@ -297,11 +304,13 @@ class _KrylovIntegral:
 
         M = ∫_a^b d(σ) c(σ)ᵀ dσ = top-right block of exp((b − a) [[s H_λ, d(b) c(a)ᵀ], [0, s Hᵀ]])
 
-    (Van Loan), one small exponential and no quadrature. Λ_i += Σ_l M_li W_l is one GEMM
-    while W is in place (see :class:`_LambdaSteps`); when the walk has passed below a
-    forward step, ∂A += s Σ_i Λ_i V_iᵀ on the pattern in one sampled product, after one
-    transpose of V into the operand layout. Memory: one Λ (the size of a forward basis)
-    per forward step that the current λ step overlaps, and that transpose.
+    (Van Loan), one small exponential and no quadrature. Λ_i += Σ_l M_li W_l is added
+    while W is in place (see :class:`_LambdaSteps` and :class:`_StepAccumulator`); when
+    the walk has passed below a forward step, ∂A += s Σ_i Λ_i V_iᵀ on the pattern in one
+    sampled product per ``_FLUSH_BLOCKS`` blocks, after transposing those blocks of V and
+    Λ into the operand layout. Memory: one Λ (the size of a forward basis) and
+    ``_StepAccumulator.ROWS`` waiting blocks per forward step that the current λ step
+    overlaps, and the transposed blocks.
     """
 
     def __init__(self, adjoint, trajectory, sign, tol):
@@ -326,15 +335,15 @@ class _KrylovIntegral:
             block[lam_size:, lam_size:] = sign * forward.H.T
             integral = torch.linalg.matrix_exp((b - a) * block)[:lam_size, lam_size:]
             if number not in self.accumulated:
-                # Λ is kept as (n·k, m), the layout of the sampled product's operand.
-                buffer = workspace.take(W[0].numel() * size, W.dtype, W.device)
-                self.accumulated[number] = (buffer, buffer[: W[0].numel() * size].view(-1, size).zero_())
-            # Early in the forward step y needs only its leading blocks (c_i(σ) decays like
-            # (σ‖A‖)^i / i!): columns below 1e-2·tol of the largest entry are left out.
-            magnitude = integral.abs().amax(0)
-            used = int((magnitude > self.drop * magnitude.max()).nonzero().max()) + 1 if bool(magnitude.max() > 0) else 0
-            if used:
-                self.accumulated[number][1][:, :used].addmm_(W.reshape(lam_size, -1).T, integral[:, :used].to(W.dtype))
+                self.accumulated[number] = _StepAccumulator(W, size)
+            self.accumulated[number].add(W, integral, self.drop)
+
+    def passed(self, low):
+        """The walk is below σ = ``low``: finish the forward steps above it.
+
+        Called after a λ solve has returned its basis to the pool, which the transpose
+        of V then reuses.
+        """
         self._flush(lambda step: step.start >= low)
 
     def _flush(self, done):
@@ -345,15 +354,84 @@ class _KrylovIntegral:
                 continue
             _, V = self.trajectory.basis(self.sign, number)
             size, n, k = V.shape
-            buffer, accumulated = self.accumulated.pop(number)
-            scratch = workspace.take(size * n * k, V.dtype, V.device)
-            right = scratch[: size * n * k].view(n * k, size).copy_(V.reshape(size, n * k).T)
-            self.adjoint.add_product(accumulated.view(n, k * size).mul_(self.sign), right.view(n, k * size))
-            workspace.give(buffer)
+            accumulator = self.accumulated.pop(number)
+            accumulated = accumulator.value().mul_(self.sign)
+            # V and Λ go into the sampled product _FLUSH_BLOCKS blocks at a time, so the
+            # transposed copies stay small.
+            scratch = workspace.take(2 * min(size, _FLUSH_BLOCKS) * n * k, V.dtype, V.device)
+            for first in range(0, size, _FLUSH_BLOCKS):
+                count = min(_FLUSH_BLOCKS, size - first)
+                left = scratch[: count * n * k].view(n * k, count).copy_(accumulated[:, first:first + count])
+                right = scratch[count * n * k: 2 * count * n * k].view(n * k, count)
+                right.copy_(V[first:first + count].reshape(count, n * k).T)
+                self.adjoint.add_product(left.view(n, k * count), right.view(n, k * count))
+            accumulator.release()
             workspace.give(scratch)
 
     def finish(self):
         self._flush(lambda step: True)
+
+
+class _StepAccumulator:
+    """Λ = Σ Wᵀ M of one forward step, (n·k, m): the layout of the sampled product's operand.
+
+    Each piece's M (m_λ × m) is cut to its significant columns (early in the forward
+    step y needs only its leading blocks: c_i(σ) decays like (σ‖A‖)^i / i!) and to its
+    numerical rank ρ (an SVD, singular values below ``drop`` of the largest left out),
+    and its rows (U S)ᵀ W wait in a buffer of ``ROWS`` blocks: one GEMM then adds many
+    pieces to Λ, instead of one pass over Λ per piece.
+    """
+
+    ROWS = 32
+
+    def __init__(self, like, size):
+        self.blocks = like[0].numel()
+        self.size = size
+        self.dtype, self.device = like.dtype, like.device
+        self.buffer = workspace.take(self.blocks * size, self.dtype, self.device)
+        self.accumulated = self.buffer[: self.blocks * size].view(self.blocks, size).zero_()
+        self.rows_buffer = None
+        self.factors = []
+        self.count = 0
+
+    def add(self, W, integral, drop):
+        """Λ += Wᵀ M for a λ basis W (m_λ, n, k) and M = ``integral`` (m_λ × m, float64)."""
+        magnitude = integral.abs().amax(0)
+        if not bool(magnitude.max() > 0):
+            return
+        used = int((magnitude > drop * magnitude.max()).nonzero().max()) + 1
+        U, S, Vh = torch.linalg.svd(integral[:, :used], full_matrices=False)
+        rank = int((S > drop * S[0]).sum())
+        flat = W.reshape(len(W), -1)
+        if rank > self.ROWS:
+            self.accumulated[:, :used].addmm_(flat.T, integral[:, :used].to(self.dtype))
+            return
+        if self.count + rank > self.ROWS:
+            self._settle()
+        if self.rows_buffer is None:
+            self.rows_buffer = workspace.take(self.ROWS * self.blocks, self.dtype, self.device)
+        rows = self.rows_buffer[: self.ROWS * self.blocks].view(self.ROWS, self.blocks)
+        torch.mm((U[:, :rank] * S[:rank]).T.to(self.dtype), flat, out=rows[self.count:self.count + rank])
+        factor = integral.new_zeros((rank, self.size))
+        factor[:, :used] = Vh[:rank]
+        self.factors.append(factor)
+        self.count += rank
+
+    def _settle(self):
+        if self.count:
+            rows = self.rows_buffer[: self.ROWS * self.blocks].view(self.ROWS, self.blocks)[: self.count]
+            self.accumulated.addmm_(rows.T, torch.cat(self.factors).to(self.dtype))
+        self.factors, self.count = [], 0
+
+    def value(self):
+        """Λ with every waiting piece added."""
+        self._settle()
+        return self.accumulated
+
+    def release(self):
+        workspace.give(self.buffer)
+        if self.rows_buffer is not None:
+            workspace.give(self.rows_buffer)
 
 
 class _LambdaSteps:

@@ -136,7 +136,7 @@ class _Arnoldi:
         """
         j = self.size
         n, k = self.V.shape[1:]
-        w = self.operator.matmul(self.V[j])
+        w = self.operator.matmul_into(self.V[j], self.V[j + 1])
         first = 0 if window is None else max(0, j + 1 - window)
         basis = self.V[first:j + 1].view(j + 1 - first, n * k)
         flat = w.view(n * k)
@@ -154,7 +154,7 @@ class _Arnoldi:
         self.H[first:j + 1, j] = coefficients
         self.H[j + 1, j] = norm
         inverse = torch.where(self.broken, 0.0, 1 / norm.clamp_min(torch.finfo(torch.float64).tiny))
-        torch.mul(w, inverse.to(self.dtype), out=self.V[j + 1])
+        w.mul_(inverse.to(self.dtype))
         self.size = j + 1
 
     def exponentials(self, sign, steps):
