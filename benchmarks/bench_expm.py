@@ -246,8 +246,12 @@ def plot(rows, path):
     import matplotlib.pyplot as plt
 
     cases = list(dict.fromkeys((row["mesh"], row["dtype"]) for row in rows))
-    figure, axes = plt.subplots(1, len(cases), figsize=(4.5 * len(cases), 4), squeeze=False)
-    for axis, (mesh, dtype) in zip(axes[0], cases):
+    columns = min(4, len(cases))
+    lines = -(-len(cases) // columns)
+    figure, axes = plt.subplots(lines, columns, figsize=(4.5 * columns, 3.6 * lines), squeeze=False)
+    for axis in axes.flat[len(cases):]:
+        axis.set_visible(False)
+    for axis, (mesh, dtype) in zip(axes.flat, cases):
         families = {}
         for row in rows:
             if (row["mesh"], row["dtype"]) == (mesh, dtype):

@@ -157,6 +157,18 @@ def test_krylov_adjoint_across_many_steps_and_both_sweeps(m_max, used):
         torch.testing.assert_close(g, e, rtol=1e-8, atol=1e-8 * float(e.abs().max()), msg=f"d{name}")
 
 
+def test_second_backward_with_retained_graph_rebuilds_the_released_bases():
+    A = _matrix("sparse").to_sparse_csr()
+    values = A.values().clone().requires_grad_()
+    matrix = csr_tensor(A.crow_indices(), A.col_indices(), values, A.shape)
+    B = torch.randn(12, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(23))
+    Y = expm_multiply(matrix, B, [0.3, 0.8, 1.5], tol=TOL, m_max=8)
+    loss = (Y**2).sum()
+    (first,) = torch.autograd.grad(loss, values, retain_graph=True)
+    (second,) = torch.autograd.grad(loss, values)
+    torch.testing.assert_close(first, second, rtol=1e-10, atol=0)
+
+
 def test_krylov_adjoint_in_float32_meets_its_tolerance():
     A = _matrix("random")
     generator = torch.Generator().manual_seed(22)

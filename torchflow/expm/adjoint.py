@@ -347,7 +347,7 @@ class _KrylovIntegral:
         self._flush(lambda step: step.start >= low)
 
     def _flush(self, done):
-        """∂A += s Σ_i Λ_i V_iᵀ for the forward steps that are ``done`` (one sampled product each)."""
+        """∂A += s Σ_i Λ_i V_iᵀ for the forward steps that are ``done``."""
         steps = self.trajectory.steps[self.sign]
         for number in sorted(self.accumulated, reverse=True):
             if not done(steps[number]):

@@ -461,13 +461,15 @@ class _Step:
 
 
 class Trajectory:
-    """The forward's Krylov steps, so that the adjoint reads X(s) at any s of the grid's span.
+    """The forward's Krylov steps, kept under autograd: X(s) = Σ_i c_i(s) V_i on every step.
 
-    Each sweep keeps its last basis in place and the start block of every step (n × k
-    each); X(s) in another step rebuilds that step's basis from its start block (its
-    products again, one step at a time), so memory is one basis per sweep plus the start
-    blocks, whatever the number of steps. :meth:`release` hands the bases back to the
-    workspace pool; later reads rebuild them.
+    The solver's observer: it records every accepted step (start, length, H, β and its
+    start block, n × k) and keeps each sweep's last basis in place. The adjoint reads the
+    coefficient recurrences off the records and the bases off :meth:`basis`; a step whose
+    basis is not in place is rebuilt from its start block (its products again, one step at
+    a time), so memory is one basis per sweep plus the start blocks, whatever the number
+    of steps. :meth:`release` hands the bases back to the workspace pool; a later read
+    rebuilds them (a second backward through a retained graph).
     """
 
     def __init__(self):
@@ -498,21 +500,16 @@ class Trajectory:
 
     def basis(self, sign, number):
         """(step, its basis blocks (size, n, k)), rebuilding the basis if another step holds the buffer."""
-        step = self._basis(sign, number)
-        return step, self.arnoldis[sign].V[: step.size]
-
-    def _basis(self, sign, number):
-        """The step, with its basis in the sweep's buffer (rebuilt if another step is there)."""
         step = self.steps[sign][number]
+        arnoldi = self.arnoldis[sign]
         if self.holding.get(sign) != number:
-            arnoldi = self.arnoldis.get(sign)
             if arnoldi.buffer is None:
                 arnoldi = self.arnoldis[sign] = self._new_arnoldi(arnoldi)
             arnoldi.start(step.X, step.weights)
             for _ in range(step.size):
                 arnoldi.extend(step.window)
             self.holding[sign] = number
-        return step
+        return step, arnoldi.V[: step.size]
 
     @staticmethod
     def _new_arnoldi(released):
