@@ -51,8 +51,8 @@ import math
 import numpy as np
 import torch
 
-from ._checks import Operator, trusted_problem
 from . import workspace
+from ._checks import Operator, trusted_problem
 from .krylov import Trajectory, expm_multiply_krylov
 
 MAX_ORDER = 32
