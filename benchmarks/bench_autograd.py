@@ -7,9 +7,11 @@ with fixed random W (or, for the ``loss at t_N`` rows, ⟨W_N, X(t_N)⟩ on the 
 alone); the gradient is taken with respect to v (|F| × 3), through D_v's construction.
 Configurations:
 
-* ``torchflow``: ``expm_multiply`` (krylov) with its adjoint backward, tol 1e-8, and at
-  tol 1e-11, which needs more Krylov products (memory should not change), for both
-  losses;
+* ``torchflow``: ``expm_multiply`` (krylov) with its default backward (``adjoint="auto"``:
+  the Chebyshev adjoint for the loss on all outputs, the Krylov adjoint for the loss at
+  t_N), tol 1e-8, and at tol 1e-11 (a higher Chebyshev degree: more memory);
+* ``adjoint=solver``: the Krylov adjoint (one λ solve per nonzero output gradient) forced,
+  at tol 1e-8 and at tol 1e-11, the reference of the gradient errors;
 * ``odeint``: torchdiffeq dopri5 (rtol 1e-7, atol 1e-9), backpropagation through the solver;
 * ``odeint_adjoint``: the same with torchdiffeq's adjoint method.
 
@@ -23,7 +25,7 @@ solve, loss) and of ``loss.backward()``. Memory: the resident set size, sampled 
 millisecond from /proc/self/statm by a thread during the untimed run, above its value
 just before the run (peak extra memory of forward + backward; torch frees large buffers
 back to the system, so the sample follows the live tensors). Gradient error: relative to
-the torchflow tol-1e-11 gradient of the same size and loss.
+the tol-1e-11 Krylov-adjoint gradient of the same size and loss.
 
 Usage::
 
@@ -53,12 +55,14 @@ FLOW_TIME = 0.2  # in units of r_M
 CONFIGURATIONS = {
     "torchflow": {"tol": 1e-8},
     "torchflow tol=1e-11": {"tol": 1e-11},
+    "torchflow, adjoint=solver": {"tol": 1e-8, "adjoint": "solver"},
+    "torchflow tol=1e-11, adjoint=solver": {"tol": 1e-11, "adjoint": "solver"},
     "torchflow, loss at t_N": {"tol": 1e-8, "loss": "last"},
-    "torchflow tol=1e-11, loss at t_N": {"tol": 1e-11, "loss": "last"},
+    "torchflow tol=1e-11, loss at t_N, adjoint=solver": {"tol": 1e-11, "loss": "last", "adjoint": "solver"},
     "odeint": {"adjoint": False},
     "odeint_adjoint": {"adjoint": True},
 }
-REFERENCES = {"all": "torchflow tol=1e-11", "last": "torchflow tol=1e-11, loss at t_N"}
+REFERENCES = {"all": "torchflow tol=1e-11, adjoint=solver", "last": "torchflow tol=1e-11, loss at t_N, adjoint=solver"}
 ODE_RTOL, ODE_ATOL = 1e-7, 1e-9
 
 
@@ -119,7 +123,7 @@ class _SegmentSum(torch.nn.Module):
 
 
 def _solver(name, mesh):
-    """f(D, X, times) -> (outputs (n_times, |V|, 3), forward products or None) for a configuration."""
+    """f(D, X, times) -> (outputs (n_times, |V|, 3), ExpmInfo or None) for a configuration."""
     from torchdiffeq import odeint, odeint_adjoint
 
     from torchflow import expm_multiply
@@ -127,8 +131,8 @@ def _solver(name, mesh):
     settings = CONFIGURATIONS[name]
     if "tol" in settings:
         def solve(D, X, times):
-            Y, info = expm_multiply(D, X, times, tol=settings["tol"], return_info=True)
-            return Y, info.matvecs
+            adjoint = settings.get("adjoint", "auto")
+            return expm_multiply(D, X, times, tol=settings["tol"], adjoint=adjoint, return_info=True)
         return solve
 
     def solve(D, X, times):
@@ -156,19 +160,21 @@ def worker(name, n_vertices, repeats, gradient_path):
     def run():
         v = v0.clone().requires_grad_()
         start = time.perf_counter()
-        Y, matvecs = solve(build(v, check=False), mesh.vertices, times)
+        Y, info = solve(build(v, check=False), mesh.vertices, times)
         loss = (weights[-1] * Y[-1]).sum() if last_only else (weights * Y).sum()
         middle = time.perf_counter()
         loss.backward()
-        return middle - start, time.perf_counter() - middle, v.grad, matvecs
+        return middle - start, time.perf_counter() - middle, v.grad, info
 
     with _PeakMemory() as memory:
-        _, _, gradient, matvecs = run()
+        _, _, gradient, info = run()
     torch.save(gradient, gradient_path)
     timings = [run()[:2] for _ in range(repeats)]
     forward = statistics.median(t[0] for t in timings)
     backward = statistics.median(t[1] for t in timings)
-    print(json.dumps({"forward": forward, "backward": backward, "memory": memory.extra, "matvecs": matvecs}))
+    matvecs, adjoint = (None, "—") if info is None else (info.matvecs, info.adjoint)
+    print(json.dumps({"forward": forward, "backward": backward, "memory": memory.extra, "matvecs": matvecs,
+                      "adjoint": adjoint}))
 
 
 def _loss(name):
@@ -204,8 +210,8 @@ def main(argv=None):
     configurations = references + [c for c in CONFIGURATIONS if c in wanted and c not in references]
 
     header = (
-        "| vertices | configuration | forward (s) | backward (s) | backward / forward | peak extra memory (MB) "
-        "| forward products | gradient error |\n|---|---|---|---|---|---|---|---|"
+        "| vertices | configuration | backward ran | forward (s) | backward (s) | backward / forward "
+        "| peak extra memory (MB) | forward products | gradient error |\n|---|---|---|---|---|---|---|---|---|"
     )
     rows = []
     print(header, flush=True)
@@ -223,7 +229,7 @@ def main(argv=None):
                 error = float((gradients[name] - reference).norm() / reference.norm())
                 products = "—" if result["matvecs"] is None else str(result["matvecs"])
                 row = (
-                    f"| {n_vertices} | {name} | {result['forward']:.3f} | {result['backward']:.3f} | "
+                    f"| {n_vertices} | {name} | {result['adjoint']} | {result['forward']:.3f} | {result['backward']:.3f} | "
                     f"{result['backward'] / result['forward']:.1f} | {result['memory'] / 2**20:.0f} | {products} | "
                     f"{'(reference)' if name == reference_name else f'{error:.1e}'} |"
                 )

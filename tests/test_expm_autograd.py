@@ -1,7 +1,10 @@
 """Gradients of expm_multiply (the adjoint Function of torchflow.expm.adjoint), float64.
 
-References: torch.autograd.gradcheck (central differences) and autograd through
-torch.linalg.matrix_exp; for the flow, central differences in the field and the positions.
+Both backward passes run: ``adjoint="solver"`` (the method's own adjoint: Krylov or
+quadrature) and ``adjoint="chebyshev"`` (torchflow.expm.chebyshev; its own identities are
+in test_chebyshev.py). References: torch.autograd.gradcheck (central differences) and
+autograd through torch.linalg.matrix_exp; for the flow, central differences in the field
+and the positions.
 """
 import math
 
@@ -18,6 +21,7 @@ from torchflow.operators import CovariantDerivative, csr_tensor
 TOL = 1e-12
 # The ode method's defaults (rtol = tol / 100) reach its error floor at tol = 1e-12 only slowly.
 OPTIONS = {"krylov": {}, "taylor": {}, "dense": {}, "ode": {"rtol": 1e-12, "atol": 1e-12}}
+ADJOINTS = ["solver", "chebyshev"]
 GRIDS = {
     "from_zero": [0.0, 0.4, 1.0],
     "not_from_zero": [0.2, 0.5, 0.9],
@@ -70,7 +74,8 @@ def _reference_gradients(A, B, times, W):
 @pytest.mark.parametrize("method", sorted(METHODS))
 @pytest.mark.parametrize("matrix", ["random", "sparse", "nonnormal"])
 @pytest.mark.parametrize("grid", sorted(GRIDS))
-def test_gradcheck_sparse_values_B_and_t(method, matrix, grid):
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_gradcheck_sparse_values_B_and_t(method, matrix, grid, adjoint):
     dense = _matrix(matrix)
     n = dense.shape[0]
     values = dense.to_sparse_csr().values().clone().requires_grad_()
@@ -78,7 +83,9 @@ def test_gradcheck_sparse_values_B_and_t(method, matrix, grid):
     times = torch.tensor(GRIDS[grid], dtype=torch.float64, requires_grad=True)
 
     def f(values, B, times):
-        return expm_multiply(_csr_from(dense, values), B, times, method=method, tol=TOL, **OPTIONS[method])
+        return expm_multiply(
+            _csr_from(dense, values), B, times, method=method, tol=TOL, adjoint=adjoint, **OPTIONS[method]
+        )
 
     # Central differences with eps = 1e-6 on outputs accurate to ~1e-12 · ‖X‖: errors ~1e-6.
     assert torch.autograd.gradcheck(f, (values, B, times), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
@@ -87,20 +94,22 @@ def test_gradcheck_sparse_values_B_and_t(method, matrix, grid):
 # The full Jacobian (every column by central differences) for the methods fast enough;
 # "ode" is covered by the randomized checks above.
 @pytest.mark.parametrize("method", ["dense", "krylov", "taylor"])
-def test_gradcheck_full_jacobian_dense(method):
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_gradcheck_full_jacobian_dense(method, adjoint):
     A = _matrix("random")[:6, :6].clone().requires_grad_()
     B = torch.randn(6, dtype=torch.float64, generator=torch.Generator().manual_seed(2), requires_grad=True)
     times = torch.tensor([0.3, 0.8], dtype=torch.float64, requires_grad=True)
 
     def f(A, B, times):
-        return expm_multiply(A, B, times, method=method, tol=TOL, **OPTIONS[method])
+        return expm_multiply(A, B, times, method=method, tol=TOL, adjoint=adjoint, **OPTIONS[method])
 
     assert torch.autograd.gradcheck(f, (A, B, times), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
 @pytest.mark.parametrize("method", sorted(METHODS))
 @pytest.mark.parametrize("grid", sorted(GRIDS))
-def test_gradients_match_matrix_exp(method, grid):
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_gradients_match_matrix_exp(method, grid, adjoint):
     A = _matrix("nonnormal")
     n = A.shape[0]
     generator = torch.Generator().manual_seed(4)
@@ -109,14 +118,16 @@ def test_gradients_match_matrix_exp(method, grid):
     W = torch.randn(len(times), n, 3, dtype=torch.float64, generator=generator)
     expected = _reference_gradients(A, B, times, W)
     inputs = [x.clone().requires_grad_() for x in (A, B, times)]
-    Y = expm_multiply(*inputs, method=method, tol=TOL, **OPTIONS[method])
+    Y, info = expm_multiply(*inputs, method=method, tol=TOL, adjoint=adjoint, return_info=True, **OPTIONS[method])
     got = torch.autograd.grad((W * Y).sum(), inputs)
+    assert info.adjoint.startswith(adjoint)
     for name, g, e in zip("ABt", got, expected):
         torch.testing.assert_close(g, e, rtol=1e-8, atol=1e-8 * float(e.abs().max()), msg=f"d{name}")
 
 
 @pytest.mark.parametrize("used", [[11], [3, 11], [0, 5], [2]])
-def test_gradients_of_a_loss_on_some_outputs(used):
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_gradients_of_a_loss_on_some_outputs(used, adjoint):
     # Zero output gradients merge intervals into one adjoint call; none beyond the last.
     A = _matrix("nonnormal")
     generator = torch.Generator().manual_seed(13)
@@ -126,7 +137,7 @@ def test_gradients_of_a_loss_on_some_outputs(used):
     W[used] = torch.randn(len(used), 10, 2, dtype=torch.float64, generator=generator)
     expected = _reference_gradients(A, B, times, W)
     inputs = [x.clone().requires_grad_() for x in (A, B, times)]
-    got = torch.autograd.grad((W * expm_multiply(*inputs, tol=TOL)).sum(), inputs)
+    got = torch.autograd.grad((W * expm_multiply(*inputs, tol=TOL, adjoint=adjoint)).sum(), inputs)
     for name, g, e in zip("ABt", got, expected):
         torch.testing.assert_close(g, e, rtol=1e-8, atol=1e-8 * float(e.abs().max()), msg=f"d{name}")
 
@@ -149,7 +160,7 @@ def test_krylov_adjoint_across_many_steps_and_both_sweeps(m_max, used):
     values = sparse.values().clone().requires_grad_()
     inputs = [values, B.clone().requires_grad_(), times.clone().requires_grad_()]
     matrix = csr_tensor(sparse.crow_indices(), sparse.col_indices(), values, A.shape)
-    Y, info = expm_multiply(matrix, *inputs[1:], tol=TOL, m_max=m_max, return_info=True)
+    Y, info = expm_multiply(matrix, *inputs[1:], tol=TOL, m_max=m_max, adjoint="solver", return_info=True)
     assert len(info.krylov_sizes) > 2
     got = torch.autograd.grad((W * Y).sum(), inputs)
     expected = (_pattern_entries(expected[0], sparse),) + tuple(expected[1:])
@@ -157,19 +168,21 @@ def test_krylov_adjoint_across_many_steps_and_both_sweeps(m_max, used):
         torch.testing.assert_close(g, e, rtol=1e-8, atol=1e-8 * float(e.abs().max()), msg=f"d{name}")
 
 
-def test_second_backward_with_retained_graph_rebuilds_the_released_bases():
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_second_backward_with_retained_graph_rebuilds_the_released_bases(adjoint):
     A = _matrix("sparse").to_sparse_csr()
     values = A.values().clone().requires_grad_()
     matrix = csr_tensor(A.crow_indices(), A.col_indices(), values, A.shape)
     B = torch.randn(12, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(23))
-    Y = expm_multiply(matrix, B, [0.3, 0.8, 1.5], tol=TOL, m_max=8)
+    Y = expm_multiply(matrix, B, [0.3, 0.8, 1.5], tol=TOL, m_max=8, adjoint=adjoint)
     loss = (Y**2).sum()
     (first,) = torch.autograd.grad(loss, values, retain_graph=True)
     (second,) = torch.autograd.grad(loss, values)
     torch.testing.assert_close(first, second, rtol=1e-10, atol=0)
 
 
-def test_krylov_adjoint_in_float32_meets_its_tolerance():
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_adjoint_in_float32_meets_its_tolerance(adjoint):
     A = _matrix("random")
     generator = torch.Generator().manual_seed(22)
     B = torch.randn(8, 3, dtype=torch.float64, generator=generator)
@@ -177,20 +190,21 @@ def test_krylov_adjoint_in_float32_meets_its_tolerance():
     W = torch.randn(6, 8, 3, dtype=torch.float64, generator=generator)
     expected = _reference_gradients(A, B, times, W)
     inputs = [x.float().requires_grad_() for x in (A, B, times)]
-    got = torch.autograd.grad((W.float() * expm_multiply(*inputs)).sum(), inputs)
+    got = torch.autograd.grad((W.float() * expm_multiply(*inputs, adjoint=adjoint)).sum(), inputs)
     for name, g, e in zip("ABt", got, expected):
         assert g.dtype == torch.float32
         assert float((g.double() - e).norm() / e.norm()) <= 1e-4, f"d{name}"
 
 
 @pytest.mark.parametrize("method", ["krylov", "taylor"])
-def test_sparse_gradient_lives_on_the_pattern(method):
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_sparse_gradient_lives_on_the_pattern(method, adjoint):
     dense = _matrix("sparse")
     A = dense.to_sparse_csr().requires_grad_()
     B = torch.randn(12, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
     times = torch.tensor([0.25, 0.5, 1.0], dtype=torch.float64)
     W = torch.randn(3, 12, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
-    (W * expm_multiply(A, B, times, method=method, tol=TOL)).sum().backward()
+    (W * expm_multiply(A, B, times, method=method, tol=TOL, adjoint=adjoint)).sum().backward()
     assert A.grad.layout == torch.sparse_csr
     assert torch.equal(A.grad.crow_indices(), A.crow_indices())
     assert torch.equal(A.grad.col_indices(), A.col_indices())
@@ -199,7 +213,7 @@ def test_sparse_gradient_lives_on_the_pattern(method):
     # COO input: converted to CSR once, the gradient reaches the COO values.
     coo_values = dense.to_sparse_coo().values().clone().requires_grad_()
     coo = torch.sparse_coo_tensor(dense.to_sparse_coo().indices(), coo_values, dense.shape, check_invariants=True)
-    (W * expm_multiply(coo, B, times, method=method, tol=TOL)).sum().backward()
+    (W * expm_multiply(coo, B, times, method=method, tol=TOL, adjoint=adjoint)).sum().backward()
     torch.testing.assert_close(coo_values.grad, A.grad.values(), rtol=1e-10, atol=1e-12)
 
 
@@ -224,8 +238,9 @@ def test_matrix_free_operator_gets_B_and_t_gradients():
     B = torch.randn(8, 2, dtype=torch.float64, requires_grad=True)
     times = torch.tensor([-0.5, 0.0, 0.7], dtype=torch.float64, requires_grad=True)
     W = torch.randn(3, 8, 2, dtype=torch.float64)
-    Y = expm_multiply(MatrixFree(A), B, times, tol=TOL)
+    Y, info = expm_multiply(MatrixFree(A), B, times, tol=TOL, return_info=True)
     got = torch.autograd.grad((W * Y).sum(), (B, times))
+    assert info.adjoint == "solver"  # no entries to bound the field of values with
     expected = _reference_gradients(A, B, times, W)[1:]
     for g, e in zip(got, expected):
         torch.testing.assert_close(g, e, rtol=1e-9, atol=1e-9)
@@ -246,7 +261,8 @@ def test_shapes_scalar_time_vector_B_and_info():
     assert not expm_multiply(A.detach(), B.detach(), 0.7).requires_grad
 
 
-def test_gradient_accuracy_follows_tol():
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_gradient_accuracy_follows_tol(adjoint):
     # A stiff interval (‖A‖ h ≈ 40) exercises the composite rule: the error follows tol.
     n = 16
     A = 100 * (torch.diag(-2 * torch.ones(n, dtype=torch.float64)) + torch.diag(torch.ones(n - 1, dtype=torch.float64), 1)
@@ -258,7 +274,7 @@ def test_gradient_accuracy_follows_tol():
     scale = float(expected.abs().max())
     for tol in (1e-4, 1e-8):
         A_ = A.clone().requires_grad_()
-        (W * expm_multiply(A_, B, times, tol=tol)).sum().backward()
+        (W * expm_multiply(A_, B, times, tol=tol, adjoint=adjoint)).sum().backward()
         assert float((A_.grad - expected).abs().max()) <= 10 * tol * scale
 
 
@@ -291,13 +307,14 @@ def _central_difference(f, x, direction, eps=1e-6):
         return (f(x + eps * direction) - f(x - eps * direction)) / (2 * eps)
 
 
-def test_field_gradient_through_flowlines():
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_field_gradient_through_flowlines(adjoint):
     mesh = meshes.icosphere(1)
     v = fields.random_lb_field(mesh, k=6, seed=0).requires_grad_()
     W = torch.randn(5, mesh.n_vertices, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
 
     def loss(field):
-        return (W * flowlines(mesh, field, 0.3, 5, tol=TOL).points).sum()
+        return (W * flowlines(mesh, field, 0.3, 5, tol=TOL, adjoint=adjoint).points).sum()
 
     loss(v).backward()
     direction = _tangent(mesh, torch.Generator().manual_seed(10))
@@ -305,7 +322,8 @@ def test_field_gradient_through_flowlines():
     assert abs(float((v.grad * direction).sum()) - float(expected)) <= 1e-6 * max(1.0, abs(float(expected)))
 
 
-def test_position_gradient_through_the_operator():
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_position_gradient_through_the_operator(adjoint):
     mesh = meshes.icosphere(1)
     build = CovariantDerivative(mesh)
     v = fields.random_lb_field(mesh, k=6, seed=1)
@@ -313,7 +331,8 @@ def test_position_gradient_through_the_operator():
     W = torch.randn(4, mesh.n_vertices, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(11))
 
     def loss(vertices):
-        return (W * expm_multiply(build(v, vertices=vertices, check=False), vertices, times, tol=TOL)).sum()
+        D = build(v, vertices=vertices, check=False)
+        return (W * expm_multiply(D, vertices, times, tol=TOL, adjoint=adjoint)).sum()
 
     X = mesh.vertices.clone().requires_grad_()
     loss(X).backward()

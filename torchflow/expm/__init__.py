@@ -14,28 +14,40 @@ for sparse (CSR/COO), dense or matrix-free A of size n × n and B of shape (n,) 
 Gradients
 ---------
 When grad mode is on and A, B or a tensor t requires grad, the call runs through a
-``torch.autograd.Function`` (:mod:`.adjoint`): the forward is the chosen method, untaped;
-the backward solves the adjoint problem with the same method, tol and options on Aᵀ, from
-the last time back to 0, injecting each output's gradient G_i at its time t_i:
+``torch.autograd.Function`` (:mod:`.adjoint`): the forward is the chosen method, untaped,
+and the backward is an adjoint, with gradients G_i of the outputs:
 
 * B: ∂B = Σ_i exp(t_i Aᵀ) G_i;  t: ∂t_i = ⟨G_i, A X(t_i)⟩;
-* A: ∂A = Σ_i ∫_0^{t_i} exp((t_i − s)Aᵀ) G_i X(s)ᵀ ds. With ``"krylov"`` this integral
-  is exact on the Krylov bases of the forward and of the adjoint solves (one small
-  Van Loan exponential per piece, no quadrature); the other methods use Gauss–Legendre
-  quadrature per grid interval, of an order chosen from ‖A‖·Δt so that it meets tol. A
-  sparse CSR (or COO) A gets its gradient on its own pattern only (nnz values, never an
-  n × n matrix); a dense A a dense gradient; a matrix-free operator none (gradients
-  reach B and t only; Aᵀ is applied as the vector–Jacobian product of its ``matmul``).
+* A: ∂A = Σ_i ∫_0^{t_i} exp((t_i − s)Aᵀ) G_i X(s)ᵀ ds. A sparse CSR (or COO) A gets its
+  gradient on its own pattern only (nnz values, never an n × n matrix); a dense A a
+  dense gradient; a matrix-free operator none (gradients reach B and t only; Aᵀ is
+  applied as the vector–Jacobian product of its ``matmul``).
 
-For a CSR A built from a values tensor, build it with
-``torchflow.operators.csr_tensor`` (as ``CovariantDerivative`` does): torch's own
-``sparse_csr_tensor`` differentiates through a dense n × n matrix. The backward costs one
-solve on Aᵀ from every output time with a nonzero gradient down to the previous one: a
-loss on the last output alone costs about one forward solve more (backward ≈ 2× forward
-at |V| = 163842), a loss on all of 30 outputs 29 short solves (≈ 6×; benchmarks/RESULTS.md).
-Under autograd a ``"krylov"`` forward keeps its last basis per sweep until the backward.
-Only first derivatives: backward with ``create_graph=True`` (double backward) raises a
-RuntimeError.
+Two backward passes (``adjoint=``):
+
+* ``"solver"``: the same grid problem on Aᵀ, solved with the forward's method, tol and
+  options from the last time back to 0, injecting each G_i at its time: one solve from
+  every output with a nonzero gradient down to the previous one. With ``"krylov"`` the
+  integral for ∂A is exact on the Krylov bases of the forward and of the adjoint solves
+  (one small Van Loan exponential per piece); the other methods use Gauss–Legendre
+  quadrature per grid interval, of an order chosen from ‖A‖·Δt so that it meets tol.
+  A loss on the last output alone costs about one forward solve more (backward ≈ 2×
+  forward at |V| = 163842); a loss on all of 30 outputs 29 short solves (≈ 4–7×).
+* ``"chebyshev"`` (:mod:`.chebyshev`): the exact gradient of a Chebyshev approximant
+  p_t(A) ≈ exp(tA), planned on a Gershgorin box around the field of values of A so
+  that ‖p_t(A) − exp(tA)‖ ≤ tol, evaluated backwards by the transposed three-term
+  recurrence: 2d products (d ≈ 1.5–2× the forward's Krylov size) whatever the number of
+  outputs with a gradient. Stored A (sparse or dense) only.
+* ``"auto"`` (default): ``"chebyshev"`` where it is expected to be cheaper (several
+  outputs carry a gradient, d ≤ ``chebyshev.DEGREE_MAX``), else ``"solver"``. The
+  backward writes which one ran into ``info.adjoint``.
+
+At |V| = 163842 with a loss on all 30 outputs the default backward takes about 2.5×
+the forward (benchmarks/RESULTS.md). For a CSR A built from a values tensor, build it
+with ``torchflow.operators.csr_tensor`` (as ``CovariantDerivative`` does): torch's own
+``sparse_csr_tensor`` differentiates through a dense n × n matrix. Under autograd a
+``"krylov"`` forward keeps its last basis per sweep until the backward. Only first
+derivatives: backward with ``create_graph=True`` (double backward) raises a RuntimeError.
 """
 import math
 import warnings
@@ -43,7 +55,7 @@ import warnings
 import torch
 
 from ._checks import default_tol, make_problem
-from .adjoint import differentiable_solve, requires_grad
+from .adjoint import ADJOINTS, differentiable_solve, requires_grad
 from .dense import MAX_DENSE_SIZE, expm_multiply_dense
 from .info import ExpmInfo
 from .krylov import expm_multiply_krylov
@@ -59,7 +71,7 @@ METHODS = {
 }
 
 
-def expm_multiply(A, B, t, *, method="krylov", tol=None, return_info=False, **options):
+def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_info=False, **options):
     r"""X(t_i) = exp(t_i A) B for a time or a grid of times.
 
     Parameters
@@ -79,6 +91,9 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, return_info=False, **op
         descending), so no time is passed twice.
     method : {"krylov", "taylor", "ode", "dense"}
         See :data:`METHODS`.
+    adjoint : {"auto", "chebyshev", "solver"}
+        The backward pass when the call is differentiated (see Gradients in the module
+        docs). ``"chebyshev"`` needs a stored A (sparse or dense tensor).
     tol : float, optional
         Relative accuracy target of every output, per column c:
 
@@ -113,7 +128,7 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, return_info=False, **op
     Raises
     ------
     ValueError
-        Unknown method; non-square A; B not (n,) / (n, k); t not scalar/1-D or not
+        Unknown method or adjoint; ``adjoint="chebyshev"`` with a matrix-free A; non-square A; B not (n,) / (n, k); t not scalar/1-D or not
         strictly monotone; NaN or inf in A, B or t; devices differ; n too large for
         ``"dense"``.
     TypeError
@@ -121,10 +136,17 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, return_info=False, **op
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
+    if adjoint not in ADJOINTS:
+        raise ValueError(f"unknown adjoint {adjoint!r}; choose one of {ADJOINTS}")
     problem = make_problem(A, B, t)
+    if adjoint == "chebyshev" and problem.operator.kind == "operator":
+        raise ValueError(
+            "adjoint='chebyshev' needs the entries of A (a sparse or dense tensor) to bound its field "
+            "of values; a matrix-free operator takes adjoint='solver' (or 'auto')"
+        )
     tolerance = default_tol(problem.dtype, tol)
     if requires_grad(problem, t):
-        result, info = differentiable_solve(METHODS[method], problem, t, tolerance, options)
+        result, info = differentiable_solve(METHODS[method], problem, t, tolerance, options, adjoint)
     else:
         result, info = METHODS[method](problem, tolerance, **options)
     # One reduction instead of an elementwise test: the sum is finite iff every entry is

@@ -1,7 +1,10 @@
 r"""Gradients of ``expm_multiply``: a ``torch.autograd.Function`` with an adjoint backward.
 
 The forward runs the chosen solver under no-grad (no tape through its iterations).
-For outputs Y_i = exp(t_i A) B and incoming gradients G_i, the backward walks every sweep
+The backward is either the Chebyshev adjoint (:mod:`.chebyshev`, 2d products whatever
+the number of outputs with a gradient; chosen by :meth:`_Setting.chebyshev_plan`) or
+the solver's adjoint described here. For outputs Y_i = exp(t_i A) B and incoming
+gradients G_i, the solver's adjoint walks every sweep
 of the grid (the times on one side of 0, ordered outward, signed s = ±1, |t_i| = τ_i)
 from its last time back to 0 with the adjoint
 
@@ -51,9 +54,11 @@ import math
 import numpy as np
 import torch
 
-from . import workspace
+from . import chebyshev, workspace
 from ._checks import Operator, trusted_problem
 from .krylov import Trajectory, expm_multiply_krylov
+
+ADJOINTS = ("auto", "chebyshev", "solver")
 
 MAX_ORDER = 32
 
@@ -121,12 +126,42 @@ class _TransposedOperator:
             return torch.autograd.grad(product, Z, X)[0]
 
 
+class _TransposedPattern:
+    """The CSR pattern of Aᵀ and the permutation that carries A's values onto it.
+
+    The last pattern is kept (``last``): a training loop or a benchmark calls with new
+    values on the same pattern (``CovariantDerivative`` reuses its indices), and a hit,
+    checked by comparing the indices, turns the sort into one gather of the values.
+    """
+
+    last = None
+
+    def __init__(self, crow, col, n):
+        rows = torch.repeat_interleave(torch.arange(n, device=crow.device), crow[1:] - crow[:-1])
+        self.crow, self.col = crow, col
+        self.order = torch.argsort(col * n + rows, stable=True)
+        self.transposed_col = rows[self.order]
+        counts = torch.bincount(col, minlength=n)
+        self.transposed_crow = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
+
+    @classmethod
+    def of(cls, A):
+        crow, col = A.crow_indices(), A.col_indices()
+        last = cls.last
+        if not (
+            last is not None and last.crow.shape == crow.shape and last.col.shape == col.shape
+            and last.crow.device == crow.device and torch.equal(last.crow, crow) and torch.equal(last.col, col)
+        ):
+            cls.last = last = cls(crow, col, A.shape[0])
+        return last
+
+
 def _transposed_csr(A):
-    """Aᵀ of a CSR matrix as CSR (values copied once)."""
-    crow = A.crow_indices()
-    rows = torch.repeat_interleave(torch.arange(A.shape[0], device=crow.device), crow[1:] - crow[:-1])
-    indices = torch.stack([A.col_indices(), rows])
-    return torch.sparse_coo_tensor(indices, A.values(), A.shape, check_invariants=False).coalesce().to_sparse_csr()
+    """Aᵀ of a CSR matrix as CSR with sorted indices (values copied once)."""
+    pattern = _TransposedPattern.of(A)
+    return torch.sparse_csr_tensor(
+        pattern.transposed_crow, pattern.transposed_col, A.values()[pattern.order], A.shape, check_invariants=False
+    )
 
 
 def _trusted_operator(matrix, like):
@@ -171,13 +206,13 @@ class _Adjoint:
         shift = float(self.operator.trace()) / n
         return max(float(Operator(M).shifted_norm1(shift)) for M in (self.matrix, self.transposed))
 
-    def add_product(self, left, right):
-        """∂A += left · rightᵀ (on the pattern for a sparse A); left, right: (n, K)."""
+    def add_product(self, left, right, alpha=1.0):
+        """∂A += alpha · left · rightᵀ (on the pattern for a sparse A); left, right: (n, K)."""
         if self.kind == "sparse":
             # A sampled dense-dense product: only the stored entries are formed.
-            self.grad += torch.sparse.sampled_addmm(self.matrix, left, right.T, beta=0.0).values()
+            self.grad += torch.sparse.sampled_addmm(self.matrix, left, right.T, beta=0.0, alpha=alpha).values()
         else:
-            self.grad += left @ right.T
+            self.grad.addmm_(left, right.T, alpha=alpha)
 
 
 class _SolvedPath:
@@ -214,15 +249,45 @@ class _SolvedPath:
 
 
 class _Setting:
-    """What the Function needs besides tensors: the validated problem and the solver call."""
+    """What the Function needs besides tensors: the validated problem, the solver call and
+    the choice of adjoint."""
 
-    def __init__(self, problem, solver, tol, options):
+    def __init__(self, problem, solver, tol, options, adjoint="auto"):
         self.problem = problem
         self.solver = solver
         self.tol = tol
         self.options = options
+        self.adjoint = adjoint
         self.info = None
         self.trajectory = None
+
+    def chebyshev_plan(self, adjoint, injected):
+        """The :class:`~.chebyshev.ChebyshevPlan` of the backward, or None for the solver's adjoint.
+
+        ``"auto"`` takes the Chebyshev adjoint for a stored A when its degree d is at
+        most ``chebyshev.DEGREE_MAX`` and its 2d products are expected to cost less than
+        the solver's adjoint: for a Krylov forward of m products and P nonzero output
+        gradients, about m + 10·P Krylov products plus the ∂A integrals, which the cheaper
+        products of the recurrence (no orthogonalisation) beat while 2d ≤ 2m + 10·P.
+        """
+        if self.adjoint == "solver" or adjoint.kind == "operator":
+            return None
+        times = [time for time, nonzero in zip(self.problem.times, injected) if nonzero]
+        box = chebyshev.field_of_values_box(adjoint.matrix, adjoint.transposed)
+        found = chebyshev.plan(box, times, self.tol, adjoint.with_matrix)
+        if self.adjoint == "chebyshev":
+            if found is None:
+                raise RuntimeError(
+                    f"adjoint='chebyshev': no Chebyshev degree up to {chebyshev.SERIES_MAX} meets tol "
+                    f"{self.tol:g} on the field-of-values box {box} of A over |t| ≤ {max(map(abs, times)):g}; "
+                    "use adjoint='solver'"
+                )
+            return found
+        if found is None or found.degree > chebyshev.DEGREE_MAX:
+            return None
+        if self.trajectory is not None and found.degree > self.info.matvecs + 5 * len(times):
+            return None
+        return found
 
     def forward(self):
         """The forward solve; a Krylov forward also keeps its :class:`~.krylov.Trajectory`."""
@@ -518,12 +583,21 @@ class _ExpmMultiply(torch.autograd.Function):
             grad_t = torch.stack([(G[i] * operator.matmul(Y[i])).sum() for i in range(len(problem.times))])
         if need_matrix or need_B:
             adjoint = _Adjoint(operator, need_matrix)
-            grad_B = torch.zeros_like(B)
-            for i in problem.zero_indices:
-                grad_B += G[i]
             injected = G.reshape(len(G), -1).ne(0).any(1).tolist()
-            for sweep in problem.sweeps:
-                grad_B += setting.sweep(adjoint, sweep, G, Y, B, injected)
+            plan = setting.chebyshev_plan(adjoint, injected) if any(injected) else None
+            setting.info.adjoint = "solver" if plan is None else f"chebyshev (degree {plan.degree})"
+            if plan is not None:
+                if setting.trajectory is not None:
+                    setting.trajectory.release()
+                indices = [i for i, nonzero in enumerate(injected) if nonzero]
+                sources = G if len(indices) == len(G) else G[indices]
+                grad_B = chebyshev.chebyshev_adjoint(adjoint, plan, B, sources, [problem.times[i] for i in indices])
+            else:
+                grad_B = torch.zeros_like(B)
+                for i in problem.zero_indices:
+                    grad_B += G[i]
+                for sweep in problem.sweeps:
+                    grad_B += setting.sweep(adjoint, sweep, G, Y, B, injected)
             if setting.trajectory is not None:
                 setting.trajectory.release()
             if need_matrix:
@@ -538,7 +612,7 @@ def requires_grad(problem, t):
     return torch.is_grad_enabled() and any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors)
 
 
-def differentiable_solve(solver, problem, t, tol, options):
+def differentiable_solve(solver, problem, t, tol, options, adjoint="auto"):
     """Run ``solver`` on ``problem`` through :class:`_ExpmMultiply`.
 
     Parameters
@@ -550,6 +624,8 @@ def differentiable_solve(solver, problem, t, tol, options):
         The caller's times (a tensor that requires grad gets ∂t).
     tol : float
     options : dict
+    adjoint : {"auto", "chebyshev", "solver"}
+        Which backward runs (see :func:`~torchflow.expm.expm_multiply`).
 
     Returns
     -------
@@ -564,6 +640,6 @@ def differentiable_solve(solver, problem, t, tol, options):
     else:
         matrix = None
     times = t.reshape(-1) if isinstance(t, torch.Tensor) else None
-    setting = _Setting(problem, solver, tol, options)
+    setting = _Setting(problem, solver, tol, options, adjoint)
     result = _ExpmMultiply.apply(setting, matrix, problem.B, times)
     return result, setting.info

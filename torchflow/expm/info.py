@@ -32,6 +32,9 @@ class ExpmInfo:
     orthogonalization : str or None
         For ``"krylov"``: the Gram–Schmidt variant that produced the last step
         (``"incomplete"`` or ``"full"``; ``orth="auto"`` starts incomplete and may switch).
+    adjoint : str or None
+        Set by the backward of a differentiable call: ``"chebyshev (degree d)"`` or
+        ``"solver"`` (see ``adjoint`` of :func:`~torchflow.expm.expm_multiply`).
     """
 
     method: str
@@ -43,3 +46,4 @@ class ExpmInfo:
     error_estimate: Optional[float] = None
     error_estimates: Optional[torch.Tensor] = None
     orthogonalization: Optional[str] = None
+    adjoint: Optional[str] = None
