@@ -23,8 +23,9 @@ Crouzeix–Palencia (‖f(A)‖ ≤ (1 + √2) sup_{W(A)} |f|) turns it into
 
 For the derivative in A, a rectangle widened by η on every side bounds the Fréchet
 derivative of p_t − exp: ‖L(A, E)‖ ≤ (1 + √2) τ_η(t) / (2η) ‖E‖ (W of the block matrix
-[[A, 2ηE], [0, A]] lies within η of W(A)). The degree d is the smallest that meets tol
-for B (and, when ∂A is wanted, tol·η·max|t| for A), minimised over γ and η.
+[[A, 2ηE], [0, A]] lies within η of W(A)). The degree d is the smallest with
+(1 + √2) τ(t_i) ≤ tol (for B) and, when ∂A is wanted, ‖L(A, E)‖ ≤ tol·max|t_i|·‖E‖,
+minimised over γ and η.
 
 Gradient. The loss ⟨G_i, p_{t_i}(A) B⟩ is differentiated exactly, by running its
 evaluation backwards (the transposition principle). With R_j = Σ_i a_j(t_i) G_i:
@@ -32,11 +33,14 @@ evaluation backwards (the transposition principle). With R_j = Σ_i a_j(t_i) G_i
     Q̄_j = R_j + 2 Mᵀ Q̄_{j+1} + σ Q̄_{j+2}   (j ≥ 1),   ∂B = Q̄_0 = R_0 + Mᵀ Q̄_1 + σ Q̄_2,
     ∂A = (1/γ) [2 Σ_{j≥2} Q̄_j Q_{j−1}ᵀ + Q̄_1 Q_0ᵀ]   (on A's pattern for a CSR A),
 
-so the backward takes d − 1 products with A (the blocks Q_j B, kept), d − 1 with Aᵀ,
-GEMMs for R_j and the sampled products, in chunks of ``CHUNK`` blocks. Memory: d + 3·CHUNK
-blocks of n × k. The error is that of p_t, (1 + √2) τ ≤ tol relative to ‖G‖ (for B) and
-to Σ|t_i|‖G_i‖‖B‖ (for A); the rectangle is a bound (Gershgorin), so d over-resolves
-rather than under-resolves.
+so the backward takes d − 2 products with A (the blocks Q_j B, j ≤ d − 2, kept), d − 1
+with Aᵀ, GEMMs for R_j and the sampled products, in chunks of ``CHUNK`` blocks. Memory:
+d + 3·CHUNK blocks of n × k. The error is that of p_t: at most tol·Σ_i‖G_i‖ in ∂B and
+tol·max|t_i|·Σ_i‖G_i‖‖B‖ in ⟨∂A, E⟩ for ‖E‖₂ = 1, plus rounding relative to ‖exp(tA)‖.
+The rectangle is a bound (Gershgorin), so d over-resolves rather than under-resolves:
+at |V| = 163842 (D_v, 30 outputs, tol 1e-8) d = 136 against the forward's 77 Krylov
+blocks, the gradient error is 1.6e-11, and the backward takes 2.4× the forward
+(benchmarks/RESULTS.md).
 """
 import math
 from dataclasses import dataclass
@@ -70,7 +74,8 @@ class FieldOfValuesBox:
 
 
 def field_of_values_box(A, transposed):
-    """Gershgorin bounds of W(A): Re W(A) ⊂ spec((A + Aᵀ)/2), Im W(A) ⊂ spec((A − Aᵀ)/2i).
+    """A box around W(A): Re W(A) = [λ_min(S), λ_max(S)] and |Im W(A)| ≤ ρ(K) for
+    S = (A + Aᵀ)/2, K = (A − Aᵀ)/2 (A real), each bounded by Gershgorin's discs.
 
     Parameters
     ----------
