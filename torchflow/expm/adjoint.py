@@ -265,10 +265,12 @@ class _Setting:
         """The :class:`~.chebyshev.ChebyshevPlan` of the backward, or None for the solver's adjoint.
 
         ``"auto"`` takes the Chebyshev adjoint for a stored A when its degree d is at
-        most ``chebyshev.DEGREE_MAX`` and its 2d products are expected to cost less than
-        the solver's adjoint: for a Krylov forward of m products and P nonzero output
-        gradients, about m + 10·P Krylov products plus the ∂A integrals, which the cheaper
-        products of the recurrence (no orthogonalisation) beat while 2d ≤ 2m + 10·P.
+        most ``chebyshev.DEGREE_MAX`` and, after a Krylov forward of m products with P
+        nonzero output gradients, d ≤ m + 7·P: the Krylov adjoint costs one λ solve over
+        the sweep plus about 12 products and their ∂A integrals per further output, the
+        Chebyshev adjoint 2d products without orthogonalisation. Calibrated on D_v
+        (bench_autograd's problem): the two break even at P ≈ 3 for 10242 vertices
+        (d = 47, m = 26) and P ≈ 8 for 163842 (d = 136, m = 77).
         """
         if self.adjoint == "solver" or adjoint.kind == "operator":
             return None
@@ -285,7 +287,7 @@ class _Setting:
             return found
         if found is None or found.degree > chebyshev.DEGREE_MAX:
             return None
-        if self.trajectory is not None and found.degree > self.info.matvecs + 5 * len(times):
+        if self.trajectory is not None and found.degree > self.info.matvecs + 7 * len(times):
             return None
         return found
 
