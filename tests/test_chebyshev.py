@@ -74,6 +74,21 @@ def test_box_contains_the_field_of_values(name):
     assert (np.abs(points.imag) <= box.imaginary + 1e-12).all()
 
 
+@pytest.mark.parametrize("index_dtype", [torch.int64, torch.int32])
+def test_transposed_csr_through_its_pattern_cache(index_dtype):
+    # The same pattern twice (the second a cache hit, with other values), then another one.
+    for seed, values_seed in ((0, 0), (0, 1), (1, 2)):
+        keep = torch.rand(40, 40, generator=torch.Generator().manual_seed(seed)) < 0.1
+        M = torch.where(keep, torch.randn(40, 40, generator=torch.Generator().manual_seed(values_seed),
+                                          dtype=torch.float64), 0.0)
+        pattern = M.to_sparse_csr()
+        A = torch.sparse_csr_tensor(pattern.crow_indices().to(index_dtype), pattern.col_indices().to(index_dtype),
+                                    pattern.values(), M.shape)
+        transposed = _transposed_csr(A)
+        assert torch.equal(transposed.to_dense(), M.T)
+        assert torch.equal(transposed.col_indices(), M.T.to_sparse_csr().col_indices())
+
+
 @pytest.mark.parametrize("symmetric", [True, False])
 def test_sparse_box_equals_the_dense_box(symmetric):
     dense = _sparse_with_pattern(_advection(), symmetric)

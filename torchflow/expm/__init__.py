@@ -36,8 +36,8 @@ Two backward passes (``adjoint=``):
 * ``"chebyshev"`` (:mod:`.chebyshev`): the exact gradient of a Chebyshev approximant
   p_t(A) ≈ exp(tA), planned on a Gershgorin box around the field of values of A so
   that ‖p_t(A) − exp(tA)‖ ≤ tol, evaluated backwards by the transposed three-term
-  recurrence: 2d products (d ≈ 1.5–2× the forward's Krylov size) whatever the number of
-  outputs with a gradient. Stored A (sparse or dense) only.
+  recurrence: 2d products (on D_v d ≈ 1.8–2.5× the forward's Krylov size) whatever the
+  number of outputs with a gradient. Stored A (sparse or dense) only.
 * ``"auto"`` (default): ``"chebyshev"`` where it is expected to be cheaper (several
   outputs carry a gradient, d ≤ ``chebyshev.DEGREE_MAX``), else ``"solver"``. The
   backward writes which one ran into ``info.adjoint``.
@@ -93,7 +93,9 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         See :data:`METHODS`.
     adjoint : {"auto", "chebyshev", "solver"}
         The backward pass when the call is differentiated (see Gradients in the module
-        docs). ``"chebyshev"`` needs a stored A (sparse or dense tensor).
+        docs). ``"chebyshev"`` needs a stored A (sparse or dense tensor); its backward
+        raises a RuntimeError when no degree up to ``chebyshev.SERIES_MAX`` meets tol on
+        A's field-of-values box (``"auto"`` then takes the solver's adjoint).
     tol : float, optional
         Relative accuracy target of every output, per column c:
 
@@ -128,9 +130,9 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
     Raises
     ------
     ValueError
-        Unknown method or adjoint; ``adjoint="chebyshev"`` with a matrix-free A; non-square A; B not (n,) / (n, k); t not scalar/1-D or not
-        strictly monotone; NaN or inf in A, B or t; devices differ; n too large for
-        ``"dense"``.
+        Unknown method or adjoint; ``adjoint="chebyshev"`` with a matrix-free A;
+        non-square A; B not (n,) / (n, k); t not scalar/1-D or not strictly monotone;
+        NaN or inf in A, B or t; devices differ; n too large for ``"dense"``.
     TypeError
         Unsupported type of A or B; integer or other unsupported dtypes; dtypes differ.
     """

@@ -137,11 +137,11 @@ class _TransposedPattern:
     last = None
 
     def __init__(self, crow, col, n):
-        rows = torch.repeat_interleave(torch.arange(n, device=crow.device), crow[1:] - crow[:-1])
+        rows = torch.repeat_interleave(torch.arange(n, device=crow.device), (crow[1:] - crow[:-1]).long())
         self.crow, self.col = crow, col
-        self.order = torch.argsort(col * n + rows, stable=True)
+        self.order = torch.argsort(col.long() * n + rows, stable=True)
         self.transposed_col = rows[self.order]
-        counts = torch.bincount(col, minlength=n)
+        counts = torch.bincount(col.long(), minlength=n)
         self.transposed_crow = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
 
     @classmethod
