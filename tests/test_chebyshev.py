@@ -83,7 +83,7 @@ def test_transposed_csr_through_its_pattern_cache(index_dtype):
                                           dtype=torch.float64), 0.0)
         pattern = M.to_sparse_csr()
         A = torch.sparse_csr_tensor(pattern.crow_indices().to(index_dtype), pattern.col_indices().to(index_dtype),
-                                    pattern.values(), M.shape)
+                                    pattern.values(), M.shape, check_invariants=True)
         transposed = _transposed_csr(A)
         assert torch.equal(transposed.to_dense(), M.T)
         assert torch.equal(transposed.col_indices(), M.T.to_sparse_csr().col_indices())
