@@ -246,11 +246,12 @@ def test_matrix_free_operator_gets_B_and_t_gradients():
         torch.testing.assert_close(g, e, rtol=1e-9, atol=1e-9)
 
 
-def test_shapes_scalar_time_vector_B_and_info():
+@pytest.mark.parametrize("adjoint", ADJOINTS)
+def test_shapes_scalar_time_vector_B_and_info(adjoint):
     A = _matrix("random").requires_grad_()
     B = torch.randn(8, dtype=torch.float64, requires_grad=True)
     t = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)
-    Y, info = expm_multiply(A, B, t, tol=TOL, return_info=True)
+    Y, info = expm_multiply(A, B, t, tol=TOL, adjoint=adjoint, return_info=True)
     assert Y.shape == (8,) and info.matvecs > 0
     gA, gB, gt = torch.autograd.grad(Y.sum(), (A, B, t))
     assert gA.shape == (8, 8) and gB.shape == (8,) and gt.shape == ()
