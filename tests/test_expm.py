@@ -386,3 +386,19 @@ def test_pooled_basis_is_reused_safely_across_sizes_and_released():
     assert sum(len(held) for held in workspace._POOL.values()) == 1
     release_workspace()
     assert not workspace._POOL
+
+
+def test_workspace_replace_frees_the_largest_buffer_that_is_too_small():
+    from torchflow.expm import release_workspace, workspace
+
+    release_workspace()
+    for numel in (10, 30):
+        workspace.give(torch.empty(numel, dtype=torch.float64))
+    assert workspace.take(20, torch.float64, "cpu").numel() == 30  # the smallest that fits
+    workspace.give(torch.empty(30, dtype=torch.float64))
+    grown = workspace.take(50, torch.float64, "cpu", replace=True)
+    assert grown.numel() == 50
+    assert [b.numel() for b in workspace._POOL[(torch.float64, torch.device("cpu"))]] == [10]
+    assert workspace.take(40, torch.float64, "cpu").numel() == 40  # without replace nothing is freed
+    assert [b.numel() for b in workspace._POOL[(torch.float64, torch.device("cpu"))]] == [10]
+    release_workspace()

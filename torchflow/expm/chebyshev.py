@@ -286,8 +286,8 @@ def chebyshev_adjoint(adjoint, chebyshev, B, G, times):
     block = n * k
     # Q_j B (j ≤ d − 2, the right factors of ∂A), and one buffer for the chunk of Q̄ (with
     # two carried blocks) and the two operands of the sampled product.
-    kept = workspace.take(degree * block, B.dtype, B.device) if adjoint.with_matrix else None
     work = workspace.take(((3 if adjoint.with_matrix else 1) * CHUNK + 2) * block, B.dtype, B.device)
+    kept = workspace.take(degree * block, B.dtype, B.device, replace=True) if adjoint.with_matrix else None
     Q = None if kept is None else kept[: degree * block].view(degree, n, k)
     try:
         if Q is not None:

@@ -15,12 +15,20 @@ CAPACITY = 3
 _POOL = {}
 
 
-def take(numel, dtype, device):
-    """A 1-D buffer of at least ``numel`` elements, from the pool when it holds one large enough."""
+def take(numel, dtype, device, replace=False):
+    """A 1-D buffer of at least ``numel`` elements, from the pool when it holds one large enough.
+
+    ``replace``: when none is large enough, first free the largest pooled buffer (too
+    small for this call). The adjoint's Chebyshev blocks outgrow the forward's Krylov
+    basis, which the pool holds at that point: replaced, one buffer serves both from the
+    next call on, instead of two being kept.
+    """
     held = _POOL.get((dtype, torch.device(device)), [])
     fitting = [i for i, buffer in enumerate(held) if buffer.numel() >= numel]
     if fitting:
         return held.pop(min(fitting, key=lambda i: held[i].numel()))
+    if replace and held:
+        held.pop(max(range(len(held)), key=lambda i: held[i].numel()))
     return torch.empty(numel, dtype=dtype, device=device)
 
 
