@@ -166,6 +166,28 @@ def test_chebyshev_gradients_match_matrix_exp(name, sparse):
     torch.testing.assert_close(got_B, expected_B, rtol=1e-8, atol=1e-9 * float(expected_B.abs().max()))
 
 
+@pytest.mark.parametrize("scale", [0.0, -0.7])
+def test_chebyshev_gradients_of_a_multiple_of_the_identity(scale):
+    # A zero-width field of values: the plan still resolves exp(tA) and its derivative.
+    A = scale * torch.eye(6, dtype=torch.float64)
+    B = torch.randn(6, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(15))
+    times = [0.0, 0.5, 1.5]
+    W = torch.randn(3, 6, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(16))
+    expected = _reference_gradients(A, B, times, W)
+    inputs = [A.clone().requires_grad_(), B.clone().requires_grad_()]
+    got = torch.autograd.grad((W * expm_multiply(*inputs, times, tol=1e-10, adjoint="chebyshev")).sum(), inputs)
+    for g, e in zip(got, expected):
+        torch.testing.assert_close(g, e, rtol=1e-8, atol=1e-9 * float(e.abs().max()))
+
+
+def test_chebyshev_at_time_zero_only():
+    A = _advection().requires_grad_()
+    B = torch.randn(12, 3, dtype=torch.float64, requires_grad=True)
+    W = torch.randn(12, 3, dtype=torch.float64)
+    gA, gB = torch.autograd.grad((W * expm_multiply(A, B, 0.0, adjoint="chebyshev")).sum(), (A, B))
+    assert torch.equal(gA, torch.zeros_like(gA)) and torch.equal(gB, W)
+
+
 def test_chunks_carry_the_recurrence(monkeypatch):
     # Chunks of 3 blocks (a partial one last) give the gradient of one long chunk.
     dense = _advection(n=16, seed=2)

@@ -218,10 +218,12 @@ def plan(box, times, tol, with_matrix):
     if abs(center) <= 1e-3 * max(half_real, half_imaginary):
         half_real += abs(center)
         center = 0.0
-    side = max(half_real, half_imaginary)
     span = float(np.abs(times).max()) if len(times) else 0.0
-    if side == 0 or span == 0:
-        return ChebyshevPlan("imaginary", center, 1.0, 2, 0.0)
+    if span == 0:
+        return ChebyshevPlan("imaginary", center, 1.0, 1, 0.0)  # p_0 = I = exp(0·A), exactly
+    # Foci and widenings scale with the rectangle, but not below 1/max|t|: a rectangle that
+    # small (A = cI at the extreme) still needs a widening of that order for ∂A.
+    side = max(half_real, half_imaginary, 1 / span)
     orientation = "imaginary" if half_imaginary >= half_real else "real"
     extremes = np.unique([times.max(), times.min()])
     widenings = [w * side for w in _WIDENINGS] if with_matrix else []
