@@ -25,7 +25,8 @@ pytestmark = pytest.mark.usefixtures("single_thread")
 
 ESTIMATE_FACTOR = 2.0
 METHOD_SETTINGS = {
-    "krylov-auto": ("krylov", {}),
+    "krylov-auto": ("krylov", {"small": "krylov"}),
+    "krylov-default": ("krylov", {}),  # may run "dense" on these small problems
     "krylov-full": ("krylov", {"orth": "full"}),
     "krylov-incomplete": ("krylov", {"orth": "incomplete"}),
     "taylor": ("taylor", {}),
@@ -215,7 +216,8 @@ def test_nonnormal_switches_auto_to_full_orthogonalisation():
     A = np.triu(np.random.default_rng(12).standard_normal((60, 60)) * 20, 1) - np.diag(np.linspace(1, 30, 60))
     B = np.random.default_rng(0).standard_normal((60, 2))
     times = [0.5, 1.0]
-    result, info = expm_multiply(torch.tensor(A), torch.tensor(B), times, return_info=True)
+    # (At n = 60 ≤ krylov.FULL_BELOW "auto" is full from the start.)
+    result, info = expm_multiply(torch.tensor(A), torch.tensor(B), times, small="krylov", return_info=True)
     assert info.orthogonalization == "full"
     exact, maxima = _reference(A, B, times)
     assert (np.linalg.norm(result.numpy() - exact, axis=1) / maxima).max() <= SLACK * 1e-8
@@ -224,8 +226,8 @@ def test_nonnormal_switches_auto_to_full_orthogonalisation():
 def test_dense_output_uses_one_step_for_many_times():
     A = torch.tensor(_random(50, 13) / 10)
     B = torch.randn(50, 3, dtype=torch.float64)
-    _, few = expm_multiply(A, B, [0.0, 1.0], return_info=True)
-    _, many = expm_multiply(A, B, torch.linspace(0, 1, 200, dtype=torch.float64), return_info=True)
+    _, few = expm_multiply(A, B, [0.0, 1.0], small="krylov", return_info=True)
+    _, many = expm_multiply(A, B, torch.linspace(0, 1, 200, dtype=torch.float64), small="krylov", return_info=True)
     assert many.matvecs == few.matvecs
     assert many.accepted_steps == few.accepted_steps
 
@@ -249,7 +251,10 @@ def test_krylov_columns_of_very_different_scales_each_meet_tol(orth):
 @pytest.mark.parametrize("method", ["krylov", "taylor", "ode"])
 def test_info_counts(method):
     A = torch.tensor(_random(30, 14) / 5)
-    _, info = expm_multiply(A, torch.randn(30, 2, dtype=torch.float64), [0.5, 1.0], method=method, return_info=True)
+    options = {"small": "krylov"} if method == "krylov" else {}
+    _, info = expm_multiply(
+        A, torch.randn(30, 2, dtype=torch.float64), [0.5, 1.0], method=method, return_info=True, **options
+    )
     assert isinstance(info, ExpmInfo)
     assert info.method == method
     assert info.matvecs > 0
@@ -381,7 +386,7 @@ def test_pooled_basis_is_reused_safely_across_sizes_and_released():
     expected_small = torch.linalg.matrix_exp(small) @ B_small
     expected_large = torch.linalg.matrix_exp(large) @ B_large
     for A, B, expected in [(large, B_large, expected_large), (small, B_small, expected_small), (large, B_large, expected_large)]:
-        error = torch.linalg.vector_norm(expm_multiply(A, B, 1.0) - expected, dim=0)
+        error = torch.linalg.vector_norm(expm_multiply(A, B, 1.0, small="krylov") - expected, dim=0)
         assert (error <= SLACK * 1e-8 * torch.linalg.vector_norm(expected, dim=0)).all()
     assert sum(len(held) for held in workspace._POOL.values()) == 1
     release_workspace()

@@ -160,7 +160,10 @@ def test_krylov_adjoint_across_many_steps_and_both_sweeps(m_max, used):
     values = sparse.values().clone().requires_grad_()
     inputs = [values, B.clone().requires_grad_(), times.clone().requires_grad_()]
     matrix = csr_tensor(sparse.crow_indices(), sparse.col_indices(), values, A.shape)
-    Y, info = expm_multiply(matrix, *inputs[1:], tol=TOL, m_max=m_max, adjoint="solver", return_info=True)
+    # Incomplete orthogonalisation: a full basis of n = 10 blocks would be exact in one step.
+    Y, info = expm_multiply(
+        matrix, *inputs[1:], tol=TOL, m_max=m_max, orth="incomplete", adjoint="solver", return_info=True
+    )
     assert len(info.krylov_sizes) > 2
     got = torch.autograd.grad((W * Y).sum(), inputs)
     expected = (_pattern_entries(expected[0], sparse),) + tuple(expected[1:])
@@ -251,7 +254,7 @@ def test_shapes_scalar_time_vector_B_and_info(adjoint):
     A = _matrix("random").requires_grad_()
     B = torch.randn(8, dtype=torch.float64, requires_grad=True)
     t = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)
-    Y, info = expm_multiply(A, B, t, tol=TOL, adjoint=adjoint, return_info=True)
+    Y, info = expm_multiply(A, B, t, tol=TOL, adjoint=adjoint, small="krylov", return_info=True)
     assert Y.shape == (8,) and info.matvecs > 0
     gA, gB, gt = torch.autograd.grad(Y.sum(), (A, B, t))
     assert gA.shape == (8, 8) and gB.shape == (8,) and gt.shape == ()

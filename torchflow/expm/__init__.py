@@ -56,7 +56,7 @@ import torch
 
 from ._checks import default_tol, make_problem
 from .adjoint import ADJOINTS, differentiable_solve, requires_grad
-from .dense import MAX_DENSE_SIZE, expm_multiply_dense
+from .dense import MAX_DENSE_SIZE, expm_multiply_dense, preferred
 from .info import ExpmInfo
 from .krylov import expm_multiply_krylov
 from .ode import expm_multiply_ode
@@ -79,14 +79,18 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
     A : (n, n) torch sparse CSR or COO tensor, dense tensor, or linear operator
         A matrix-free operator is any object with ``.shape`` and ``matmul(X)`` (or ``@``)
         accepting (n, k) tensors; COO is converted to CSR once.
-    B : (n,) or (n, k) tensor
-        Same dtype (float32 or float64) and device as A. The k columns are advanced
+    B : (n,) or (n, k) tensor, dense or torch sparse
+        Same device as A; float32, float64, complex64 or complex128, the same as A's or
+        real against complex (the real one is promoted to the pair's complex dtype, as in
+        scipy: float64 with complex64 gives complex128); a sparse B is made dense once
+        (the result is dense). The k columns are advanced
         together: one product with A per step serves all of them (``"krylov"`` builds
         one basis shared by the k columns; it keeps that buffer for the next call,
         see :func:`release_workspace`).
     t : float or 1-D sequence/tensor of times
         Any strictly monotone grid, increasing or decreasing, negative times allowed,
-        not necessarily containing 0. A tensor must have A's dtype and device. The grid
+        not necessarily containing 0. Real: a tensor must have the real dtype of A and B
+        (float64 for complex128) and their device. The grid
         is walked outward from t = 0 (positive times ascending, negative times
         descending), so no time is passed twice.
     method : {"krylov", "taylor", "ode", "dense"}
@@ -97,7 +101,7 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         raises a RuntimeError when no degree up to ``chebyshev.SERIES_MAX`` meets tol on
         A's field-of-values box (``"auto"`` then takes the solver's adjoint).
     tol : float, optional
-        Relative accuracy target of every output, per column c:
+        Relative accuracy target of every output, per column c (complex: Hermitian norms):
 
             ‖X̃_c(t_i) − X_c(t_i)‖₂ ≤ tol · max_s ‖X_c(s)‖₂,
 
@@ -112,7 +116,11 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         Also return an :class:`ExpmInfo` with the work done and the error estimate.
     **options
         Passed to the method: ``"krylov"``: ``m_max``, ``orth`` ("auto" | "full" |
-        "incomplete"), ``orth_window``, ``check_every``; ``"taylor"``: ``max_degree``;
+        "incomplete"), ``orth_window``, ``check_every``, and ``small`` ("auto" |
+        "krylov"): with "auto" (default) and no other option, a stored A with n ≤ 128, or
+        n ≤ 1024 and max|t|·‖A‖₁ ≥ n, runs the ``"dense"`` method instead where its
+        rounding ε·max|t|·‖A‖₁ is below tol / 10 (faster there; ``info.method`` and
+        ``info.chosen`` say so); ``"taylor"``: ``max_degree``;
         ``"ode"``: ``ode_method`` (default "dopri5"), ``rtol``, ``atol``, ``ode_options``;
         ``"dense"``: ``max_size``.
 
@@ -147,10 +155,21 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
             "of values; a matrix-free operator takes adjoint='solver' (or 'auto')"
         )
     tolerance = default_tol(problem.dtype, tol)
+    if problem.dtype.is_complex and adjoint == "chebyshev":
+        raise ValueError("adjoint='chebyshev' supports real A and B only; use adjoint='solver' (or 'auto')")
+    solver, chosen = METHODS[method], None
+    if method == "krylov":
+        small = options.pop("small", "auto")
+        if small not in ("auto", "krylov"):
+            raise ValueError(f"small must be 'auto' or 'krylov', got {small!r}")
+        chosen = preferred(problem, tolerance) if small == "auto" and not options else None
+        if chosen is not None:
+            solver = expm_multiply_dense
     if requires_grad(problem, t):
-        result, info = differentiable_solve(METHODS[method], problem, t, tolerance, options, adjoint)
+        result, info = differentiable_solve(solver, problem, t, tolerance, options, adjoint)
     else:
-        result, info = METHODS[method](problem, tolerance, **options)
+        result, info = solver(problem, tolerance, **options)
+    info.chosen = chosen
     # One reduction instead of an elementwise test: the sum is finite iff every entry is
     # (short of entries near the largest float, which count as an overflow too).
     estimate = info.error_estimate

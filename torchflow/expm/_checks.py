@@ -5,6 +5,10 @@ Every method receives a :class:`Problem`: ``A`` wrapped as a counting :class:`Op
 at t = 0 and move outward (one over the positive times, one over the negative ones), so
 that no method ever integrates through a requested time twice or starts anywhere but
 at the known value X(0) = B.
+
+Complex A or B is accepted; a real operand meeting a complex one is promoted to the
+complex dtype of the pair (float32 with complex64, float64 with either complex dtype
+gives complex128), as scipy does. A sparse B is made dense once.
 """
 import math
 from dataclasses import dataclass
@@ -12,7 +16,7 @@ from typing import List, Optional
 
 import torch
 
-SUPPORTED_DTYPES = (torch.float32, torch.float64)
+SUPPORTED_DTYPES = (torch.float32, torch.float64, torch.complex64, torch.complex128)
 
 
 class Operator:
@@ -59,14 +63,39 @@ class Operator:
         self.dtype = getattr(A, "dtype", None)
         self.device = getattr(A, "device", None)
         self.matvecs = 0
+        self.real_on_complex = False
         self.product_matrix = product_form(A) if self.kind == "sparse" else A
 
     def matmul(self, X):
         """A @ X for X of shape (n, k); counts one product."""
         self.matvecs += 1
-        if self.kind == "operator" and hasattr(self.A, "matmul"):
-            return self.A.matmul(X)
+        if self.kind == "operator":
+            if self.real_on_complex:
+                # A real operator on a complex block: real and imaginary parts as 2k real columns.
+                n, k = X.shape
+                real = self._apply(torch.view_as_real(X).reshape(n, 2 * k))
+                return torch.view_as_complex(real.reshape(n, k, 2).contiguous())
+            return self._apply(X)
         return self.product_matrix @ X
+
+    def _apply(self, X):
+        return self.A.matmul(X) if hasattr(self.A, "matmul") else self.A @ X
+
+    def promote(self, dtype):
+        """Make a real A act in the complex ``dtype`` (differentiably for stored A)."""
+        if self.dtype == dtype:
+            return
+        if self.kind == "dense":
+            self.A = self.A.to(dtype)
+        elif self.kind == "sparse":
+            # torch's CSR .to() has no backward; rebuilding from the values keeps the pattern's gradient.
+            from ..operators._sparse import csr_tensor
+
+            self.A = csr_tensor(self.A.crow_indices(), self.A.col_indices(), self.A.values().to(dtype), self.A.shape)
+            self.product_matrix = product_form(self.A)
+        else:
+            self.real_on_complex = True
+        self.dtype = dtype
 
     def matmul_into(self, X, out):
         """``out`` ← A @ X for X and ``out`` of shape (n, k); counts one product.
@@ -110,12 +139,12 @@ class Operator:
             rows, cols, values = self._coordinates()
             on_diagonal = rows == cols
             shifted = torch.where(on_diagonal, values - shift, values).abs()
-            column_sums = torch.zeros(self.n, dtype=values.dtype, device=values.device)
+            column_sums = torch.zeros(self.n, dtype=shifted.dtype, device=values.device)
             column_sums.index_add_(0, cols, shifted)
             # Columns without a stored diagonal entry still carry |shift| on it.
             has_diagonal = torch.zeros(self.n, dtype=torch.bool, device=values.device)
             has_diagonal[cols[on_diagonal]] = True
-            column_sums = column_sums + torch.where(has_diagonal, 0.0, abs(float(shift)))
+            column_sums = column_sums + torch.where(has_diagonal, 0.0, float(abs(shift)))
             return column_sums.max() if self.n else column_sums.new_zeros(())
         return None
 
@@ -189,7 +218,9 @@ class Problem:
 
 def _check_dtype(name, dtype):
     if dtype not in SUPPORTED_DTYPES:
-        raise TypeError(f"{name} has dtype {dtype}; expm_multiply supports float32 and float64 only")
+        raise TypeError(
+            f"{name} has dtype {dtype}; expm_multiply supports float32, float64, complex64 and complex128"
+        )
 
 
 def _check_finite(name, values):
@@ -204,10 +235,11 @@ def _time_grid(t, dtype, device):
     if isinstance(t, (int, float)):
         return [float(t)], True
     if isinstance(t, torch.Tensor):
+        real = dtype.to_real()
         if t.dtype.is_complex or not t.dtype.is_floating_point:
-            raise TypeError(f"t has dtype {t.dtype}; pass floating-point times ({dtype})")
-        if t.dtype != dtype:
-            raise TypeError(f"t has dtype {t.dtype} but A and B are {dtype}; convert t (t.to({dtype}))")
+            raise TypeError(f"t has dtype {t.dtype}; pass real floating-point times ({real})")
+        if t.dtype != real:
+            raise TypeError(f"t has dtype {t.dtype} but A and B are {dtype}; convert t (t.to({real}))")
         if t.device != device:
             raise ValueError(f"t is on {t.device} but A and B are on {device}")
         if t.ndim > 1:
@@ -243,13 +275,19 @@ def make_problem(A, B, t):
     operator = Operator(A)
     if not isinstance(B, torch.Tensor):
         raise TypeError(f"B must be a torch.Tensor, got {type(B).__name__}")
-    if B.layout != torch.strided:
-        raise TypeError(f"B must be a dense tensor, got layout {B.layout}")
+    if B.layout in (torch.sparse_coo, torch.sparse_csr, torch.sparse_csc, torch.sparse_bsr, torch.sparse_bsc):
+        B = B.to_dense()  # the result is dense anyway (as in scipy): one conversion
+    elif B.layout != torch.strided:
+        raise TypeError(f"B must be a dense or sparse tensor, got layout {B.layout}")
     _check_dtype("B", B.dtype)
     if operator.dtype is not None:
         _check_dtype("A", operator.dtype)
         if operator.dtype != B.dtype:
-            raise TypeError(f"A has dtype {operator.dtype} but B has dtype {B.dtype}; convert one of them")
+            if operator.dtype.is_complex == B.dtype.is_complex:
+                raise TypeError(f"A has dtype {operator.dtype} but B has dtype {B.dtype}; convert one of them")
+            common = torch.promote_types(operator.dtype, B.dtype)
+            operator.promote(common)
+            B = B.to(common)
     else:
         operator.dtype = B.dtype
     if operator.device is not None and torch.device(operator.device) != B.device:

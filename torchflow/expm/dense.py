@@ -4,7 +4,34 @@ import torch
 from .info import ExpmInfo
 
 MAX_DENSE_SIZE = 5000
+# method="krylov" runs this method instead for a stored A up to this size ...
+SMALL_SIZE = 128
+# ... and up to this size when max|t|·‖A‖₁ ≥ n (a Krylov basis would need about that many blocks).
+STIFF_SIZE = 1024
 
+
+def preferred(problem, tol):
+    """Why the dense method beats Krylov on ``problem`` (a sentence), or None.
+
+    At n ≤ ``SMALL_SIZE`` one small exponential per time costs less than the Python
+    overhead of Krylov steps (scipy's suite: n ≤ 40); for n ≤ ``STIFF_SIZE`` with
+    max|t|·‖A‖₁ ≥ n, Krylov steps would need a basis about as large as the space.
+    Only where the dense method's rounding level ε·max|t|·‖A‖₁ (its error estimate)
+    stays below tol / 10, and never for a matrix-free A (densifying takes n products).
+    """
+    operator = problem.operator
+    n = operator.n
+    if operator.kind == "operator" or n > STIFF_SIZE or not problem.times:
+        return None
+    with torch.no_grad():
+        stiffness = max(map(abs, problem.times)) * float(operator.shifted_norm1(0.0))
+    if torch.finfo(problem.dtype).eps * max(1.0, stiffness) > tol / 10:
+        return None
+    if n <= SMALL_SIZE:
+        return f"dense: n = {n} <= {SMALL_SIZE}"
+    if stiffness >= n:
+        return f"dense: max|t|·‖A‖₁ = {stiffness:.3g} >= n = {n}"
+    return None
 
 def expm_multiply_dense(problem, tol, *, max_size=MAX_DENSE_SIZE):
     """exp(t_i A) B with one dense n × n matrix exponential per time.

@@ -32,6 +32,13 @@ class ExpmInfo:
     orthogonalization : str or None
         For ``"krylov"``: the Gram–Schmidt variant that produced the last step
         (``"incomplete"`` or ``"full"``; ``orth="auto"`` starts incomplete and may switch).
+    exhausted : bool
+        For ``"krylov"``: some step found an invariant subspace or spanned the whole space
+        (n blocks, fully orthogonalised), which makes that step exact.
+    chosen : str or None
+        Why ``method`` differs from the one asked for: ``method="krylov"`` on a small or
+        stiff stored A runs ``"dense"`` (see ``small`` of
+        :func:`~torchflow.expm.expm_multiply`), e.g. ``"dense: n = 7 <= 128"``.
     adjoint : str or None
         Set by the backward of a differentiable call: ``"chebyshev (degree d)"`` or
         ``"solver"`` (see ``adjoint`` of :func:`~torchflow.expm.expm_multiply`).
@@ -46,4 +53,6 @@ class ExpmInfo:
     error_estimate: Optional[float] = None
     error_estimates: Optional[torch.Tensor] = None
     orthogonalization: Optional[str] = None
+    exhausted: bool = False
+    chosen: Optional[str] = None
     adjoint: Optional[str] = None

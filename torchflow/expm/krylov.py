@@ -42,9 +42,15 @@ Design (after Expokit's ``expv``, Niesen & Wright's ``phipm`` and KIOPS):
   one small exponential, never a product;
 * all requested times inside an accepted step come from one small exponential and one
   product of the coefficients with the basis;
-* the Hessenberg matrix and its exponentials are float64 even for float32 A and B;
+* complex A or B: ⟨X, Y⟩_w = Σ_c w_c X_cᴴ Y_c (Hermitian), a complex H; for
+  skew-Hermitian A, exp(sA) is unitary and the error is bounded with growth factor 1;
+* the Hessenberg matrix and its exponentials are float64 (complex128 for complex A or
+  B) even for float32 (complex64) A and B;
 * happy breakdown (h_{j+1,j} ≤ 100 ε times the largest Hessenberg entry so far) zeroes
-  the next block, which leaves an exactly invariant leading block in H;
+  the next block, which leaves an exactly invariant leading block in H; so does an
+  exhausted space (m = n blocks, orthogonalised in full): then one step is exact for
+  any length. ``orth="auto"`` orthogonalises in full from the start when n ≤
+  ``FULL_BELOW`` (the whole space fits in a basis of that size);
 * the basis lives in a pooled buffer (:mod:`.workspace`) reused by the next call.
 """
 import bisect
@@ -67,6 +73,8 @@ _CLOSE = 1e3
 # Output times combined per basis product (see _Stepper._combine).
 _CHUNK = 8
 _EPS64 = torch.finfo(torch.float64).eps
+# orth="auto" with n up to this: full orthogonalisation, basis up to n (exact after n blocks).
+FULL_BELOW = 128
 
 
 class _Arnoldi:
@@ -95,7 +103,7 @@ class _Arnoldi:
             buffer = torch.empty(shape[0] * shape[1] * shape[2], dtype=self.dtype, device=operator.device)
         self.buffer = buffer
         self.V = buffer[: shape[0] * shape[1] * shape[2]].view(shape)
-        self.H = torch.zeros((m_max + 1, m_max), dtype=torch.float64, device=operator.device)
+        self.H = torch.zeros((m_max + 1, m_max), dtype=hessenberg_dtype(self.dtype), device=operator.device)
         self.scale_seen = torch.zeros((), dtype=torch.float64, device=operator.device)
         self.breakdown_factor = 100 * torch.finfo(self.dtype).eps
 
@@ -132,7 +140,9 @@ class _Arnoldi:
 
         ``window=None`` orthogonalises against the whole basis with classical Gram–Schmidt
         run twice (CGS2: the second pass restores what cancellation lost in the first);
-        an integer orthogonalises once against the last ``window`` blocks only.
+        an integer orthogonalises once against the last ``window`` blocks only. With the
+        whole space spanned (n blocks, full orthogonalisation) the step is exact: the
+        remainder is rounding and counts as a breakdown.
         """
         j = self.size
         n, k = self.V.shape[1:]
@@ -140,16 +150,19 @@ class _Arnoldi:
         first = 0 if window is None else max(0, j + 1 - window)
         basis = self.V[first:j + 1].view(j + 1 - first, n * k)
         flat = w.view(n * k)
-        coefficients = basis @ self._dual(w)
+        # basis.conj(): the Hermitian product (a no-op view for real blocks).
+        coefficients = basis.conj() @ self._dual(w)
         flat.addmv_(basis.T, coefficients, alpha=-1)
         if window is None:
-            correction = basis @ self._dual(w)
+            correction = basis.conj() @ self._dual(w)
             flat.addmv_(basis.T, correction, alpha=-1)
             coefficients = coefficients + correction
-        coefficients = coefficients.to(torch.float64)
+        coefficients = coefficients.to(self.H.dtype)
         norm = self.norm(w)
         self.scale_seen = torch.maximum(self.scale_seen, torch.maximum(coefficients.abs().max(), norm))
         self.broken = self.broken | (norm <= self.breakdown_factor * self.scale_seen)
+        if window is None and j + 1 == n:
+            self.broken = torch.ones_like(self.broken)
         norm = torch.where(self.broken, 0.0, norm)
         self.H[first:j + 1, j] = coefficients
         self.H[j + 1, j] = norm
@@ -185,6 +198,11 @@ class _Arnoldi:
         return out
 
 
+def hessenberg_dtype(dtype):
+    """float64, or complex128 for complex blocks: the small matrices' working precision."""
+    return torch.complex128 if dtype.is_complex else torch.float64
+
+
 def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2, check_every=4, observer=None):
     """exp(t_i A) B for every t_i of the grid by adaptive Krylov steps with dense output.
 
@@ -207,7 +225,9 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
         in the Arnoldi relation for any A; fastest when A is close to skew- or
         self-adjoint). ``"auto"`` (default): incomplete, switching to full for the rest
         of the sweep as soon as a step's rounding estimate (cancellation in V_m y)
-        exceeds a tenth of the tolerance — the safe choice for non-normal A.
+        exceeds a tenth of the tolerance — the safe choice for non-normal A; full from
+        the start when n ≤ ``FULL_BELOW``, with m_max = n by default, so that one step
+        spans the whole space and is exact.
     orth_window : int
         Vectors kept in the incomplete recurrence (2 is the three-term recurrence).
     check_every : int
@@ -231,19 +251,19 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
         raise ValueError(f"orth_window must be a positive integer, got {orth_window}")
     if int(check_every) < 1:
         raise ValueError(f"check_every must be a positive integer, got {check_every}")
-    full = orth == "full"
-    if m_max is None:
-        m_max = 32 if full else 128
-    if int(m_max) < 1:
-        raise ValueError(f"m_max must be a positive integer, got {m_max}")
     operator = problem.operator
     n, k = problem.B.shape
+    full = orth == "full" or (orth == "auto" and n <= FULL_BELOW)
+    if m_max is None:
+        m_max = n if n <= FULL_BELOW else 32 if full else 128
+    if int(m_max) < 1:
+        raise ValueError(f"m_max must be a positive integer, got {m_max}")
     result = problem.new_result()
     info = ExpmInfo("krylov", tol, orthogonalization="full" if full else "incomplete")
     estimates = torch.zeros(len(problem.times), dtype=torch.float64)
     if n and k and problem.sweeps:
         size = min(int(m_max), n)
-        stepper = _Stepper(operator.dtype, tol, orth, int(orth_window), int(check_every), info)
+        stepper = _Stepper(operator.dtype, tol, "full" if full else orth, int(orth_window), int(check_every), info)
         try:
             for sweep in problem.sweeps:
                 if stepper.arnoldi is None:
@@ -408,7 +428,8 @@ class _Stepper:
             if m < next_check and m < capacity:
                 continue
             if bool(arnoldi.broken):
-                # Invariant subspace found: the step is exact at any length.
+                # Invariant subspace found (or the whole space spanned): the step is exact at any length.
+                self.info.exhausted = True
                 return remaining, self._local_error(sign, remaining, beta), beta
             local_error = self._local_error(sign, remaining, beta)
             excess = self._excess(local_error, per_unit_time * remaining)
