@@ -64,6 +64,7 @@ class Operator:
         self.device = getattr(A, "device", None)
         self.matvecs = 0
         self.real_on_complex = False
+        self.promoted_values = None
         self.product_matrix = product_form(A) if self.kind == "sparse" else A
 
     def matmul(self, X):
@@ -86,12 +87,15 @@ class Operator:
         if self.dtype == dtype:
             return
         if self.kind == "dense":
-            self.A = self.A.to(dtype)
+            self.A = self.product_matrix = self.A.to(dtype)
         elif self.kind == "sparse":
             # torch's CSR .to() has no backward; rebuilding from the values keeps the pattern's gradient.
             from ..operators._sparse import csr_tensor
 
-            self.A = csr_tensor(self.A.crow_indices(), self.A.col_indices(), self.A.values().to(dtype), self.A.shape)
+            # The promoted values, not A.values(), carry the gradient: a complex CSR's values
+            # view has no real part for the backward of .to() to take.
+            self.promoted_values = self.A.values().to(dtype)
+            self.A = csr_tensor(self.A.crow_indices(), self.A.col_indices(), self.promoted_values, self.A.shape)
             self.product_matrix = product_form(self.A)
         else:
             self.real_on_complex = True
@@ -224,7 +228,10 @@ def _check_dtype(name, dtype):
 
 
 def _check_finite(name, values):
-    if values is not None and values.numel() and not bool(torch.isfinite(values).all()):
+    if values is None or not values.numel():
+        return
+    # |z| for complex: torch cannot view a complex CSR's values as real pairs.
+    if not bool(torch.isfinite(values.abs() if values.is_complex() else values).all()):
         raise ValueError(f"{name} contains NaN or inf")
 
 
@@ -318,7 +325,7 @@ def trusted_problem(operator, B, times):
 def default_tol(dtype, tol: Optional[float]):
     """The documented per-dtype default, or a checked user value."""
     if tol is None:
-        return 1e-8 if dtype == torch.float64 else 1e-5
+        return 1e-8 if dtype in (torch.float64, torch.complex128) else 1e-5
     tol = float(tol)
     if not (tol > 0 and math.isfinite(tol)):
         raise ValueError(f"tol must be a positive finite float, got {tol}")

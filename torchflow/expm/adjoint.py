@@ -16,6 +16,12 @@ and then
 * ∂t_i = ⟨G_i, A Y_i⟩;
 * ∂A = Σ_sweeps s ∫_0^{τ_last} λ(σ) y(σ)ᵀ dσ, kept on A's sparsity pattern for a CSR A.
 
+Complex A or B: every ᵀ above and below is the conjugate transpose ᴴ and
+∂t_i = Re⟨G_i, A Y_i⟩ (t is real), which is torch's convention for complex autograd
+(the gradient of a real loss L is ∂L/∂z̄ up to the factor 2: the same as differentiating
+``torch.linalg.matrix_exp(t A) @ B``); a real operand promoted to complex gets the real
+part. The Chebyshev adjoint is real-only: ``"auto"`` takes the solver's adjoint.
+
 λ paths. λ jumps by G_j at every τ_j with G_j ≠ 0 and is smooth between: one solver call
 on Aᵀ (a *path*) carries it from one such injection down to the next (or to 0), and
 nothing is computed beyond the last nonzero G_j, so a loss on the last output alone
@@ -157,10 +163,12 @@ class _TransposedPattern:
 
 
 def _transposed_csr(A):
-    """Aᵀ of a CSR matrix as CSR with sorted indices (values copied once)."""
+    """Aᴴ (Aᵀ for real A) of a CSR matrix as CSR with sorted indices (values copied once)."""
     pattern = _TransposedPattern.of(A)
+    values = A.values()[pattern.order]
     return torch.sparse_csr_tensor(
-        pattern.transposed_crow, pattern.transposed_col, A.values()[pattern.order], A.shape, check_invariants=False
+        pattern.transposed_crow, pattern.transposed_col, values.conj_physical() if values.is_complex() else values,
+        A.shape, check_invariants=False,
     )
 
 
@@ -190,7 +198,7 @@ class _Adjoint:
         if self.kind == "sparse":
             self.transposed = _transposed_csr(self.matrix)
         elif self.kind == "dense":
-            self.transposed = self.matrix.T.contiguous()
+            self.transposed = self.matrix.mH.resolve_conj().contiguous()
         else:
             self.transposed = _TransposedOperator(operator)
         self.transposed_operator = _trusted_operator(self.transposed, operator)
@@ -203,16 +211,16 @@ class _Adjoint:
         n = self.operator.n
         if not n:
             return 0.0
-        shift = float(self.operator.trace()) / n
+        shift = self.operator.trace().item() / n  # complex for a complex A
         return max(float(Operator(M).shifted_norm1(shift)) for M in (self.matrix, self.transposed))
 
     def add_product(self, left, right, alpha=1.0):
-        """∂A += alpha · left · rightᵀ (on the pattern for a sparse A); left, right: (n, K)."""
+        """∂A += alpha · left · rightᴴ (on the pattern for a sparse A); left, right: (n, K)."""
         if self.kind == "sparse":
             # A sampled dense-dense product: only the stored entries are formed.
-            self.grad += torch.sparse.sampled_addmm(self.matrix, left, right.T, beta=0.0, alpha=alpha).values()
+            self.grad += torch.sparse.sampled_addmm(self.matrix, left, right.mH, beta=0.0, alpha=alpha).values()
         else:
-            self.grad.addmm_(left, right.T, alpha=alpha)
+            self.grad.addmm_(left, right.mH, alpha=alpha)
 
 
 class _SolvedPath:
@@ -272,7 +280,7 @@ class _Setting:
         (bench_autograd's problem): the two break even at P ≈ 3 for 10242 vertices
         (d = 47, m = 26) and P ≈ 8 for 163842 (d = 136, m = 77).
         """
-        if self.adjoint == "solver" or adjoint.kind == "operator":
+        if self.adjoint == "solver" or adjoint.kind == "operator" or adjoint.matrix.dtype.is_complex:
             return None
         times = [time for time, nonzero in zip(self.problem.times, injected) if nonzero]
         box = chebyshev.field_of_values_box(adjoint.matrix, adjoint.transposed)
@@ -398,8 +406,8 @@ class _KrylovIntegral:
             size, lam_size = len(c), len(d)
             block = c.new_zeros((lam_size + size, lam_size + size))
             block[:lam_size, :lam_size] = sign * H
-            block[:lam_size, lam_size:] = torch.outer(d, c)
-            block[lam_size:, lam_size:] = sign * forward.H.T
+            block[:lam_size, lam_size:] = torch.outer(d, c.conj())
+            block[lam_size:, lam_size:] = sign * forward.H.mH
             integral = torch.linalg.matrix_exp((b - a) * block)[:lam_size, lam_size:]
             if number not in self.accumulated:
                 self.accumulated[number] = _StepAccumulator(W, size)
@@ -582,7 +590,8 @@ class _ExpmMultiply(torch.autograd.Function):
         _, need_matrix, need_B, need_t = ctx.needs_input_grad
         grad_matrix = grad_B = grad_t = None
         if need_t:
-            grad_t = torch.stack([(G[i] * operator.matmul(Y[i])).sum() for i in range(len(problem.times))])
+            # Re⟨G_i, A Y_i⟩: t is real (torch's convention for a real input of a complex map).
+            grad_t = torch.stack([(G[i].conj() * operator.matmul(Y[i])).real.sum() for i in range(len(problem.times))])
         if need_matrix or need_B:
             adjoint = _Adjoint(operator, need_matrix)
             injected = G.reshape(len(G), -1).ne(0).any(1).tolist()
@@ -636,7 +645,7 @@ def differentiable_solve(solver, problem, t, tol, options, adjoint="auto"):
     """
     operator = problem.operator
     if operator.kind == "sparse":
-        matrix = operator.A.values()
+        matrix = operator.A.values() if operator.promoted_values is None else operator.promoted_values
     elif operator.kind == "dense":
         matrix = operator.A
     else:

@@ -40,7 +40,7 @@ def expm_multiply_ode(problem, tol, *, ode_method="dopri5", rtol=None, atol=None
         atol = rtol * (scale if scale > 0 else 1.0)
     result = problem.new_result()
     for sweep in problem.sweeps:
-        grid = torch.tensor([0.0] + [sweep.sign * x for x in sweep.times], dtype=B.dtype, device=B.device)
+        grid = torch.tensor([0.0] + [sweep.sign * x for x in sweep.times], dtype=B.dtype.to_real(), device=B.device)
         try:
             trajectory = odeint(
                 lambda _, X: operator.matmul(X), B, grid, rtol=rtol, atol=atol, method=ode_method, options=ode_options
