@@ -22,3 +22,5 @@ def bumpy():
 def pytest_configure(config):
     # torch flags every sparse CSR construction as beta; torchflow filters it, pytest resets filters.
     config.addinivalue_line("filterwarnings", "ignore:Sparse CSR tensor support is in beta:UserWarning")
+    # A mark of scipy's test_expm_multiply.py, which test_scipy_suite.py runs.
+    config.addinivalue_line("markers", "fail_slow(seconds): scipy's mark for a slow test (unused here)")

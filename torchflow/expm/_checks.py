@@ -63,7 +63,7 @@ class Operator:
         self.dtype = getattr(A, "dtype", None)
         self.device = getattr(A, "device", None)
         self.matvecs = 0
-        self.real_on_complex = False
+        self.operand_dtype = None
         self.promoted_values = None
         self.product_matrix = product_form(A) if self.kind == "sparse" else A
 
@@ -71,19 +71,26 @@ class Operator:
         """A @ X for X of shape (n, k); counts one product."""
         self.matvecs += 1
         if self.kind == "operator":
-            if self.real_on_complex:
+            own = self.operand_dtype
+            if own is None:
+                return self._apply(X)
+            if not own.is_complex:
                 # A real operator on a complex block: real and imaginary parts as 2k real columns.
                 n, k = X.shape
-                real = self._apply(torch.view_as_real(X).reshape(n, 2 * k))
-                return torch.view_as_complex(real.reshape(n, k, 2).contiguous())
-            return self._apply(X)
+                real = self._apply(torch.view_as_real(X).reshape(n, 2 * k).to(own))
+                return torch.view_as_complex(real.to(self.dtype.to_real()).reshape(n, k, 2).contiguous())
+            return self._apply(X.to(own)).to(self.dtype)
         return self.product_matrix @ X
 
     def _apply(self, X):
         return self.A.matmul(X) if hasattr(self.A, "matmul") else self.A @ X
 
     def promote(self, dtype):
-        """Make a real A act in the complex ``dtype`` (differentiably for stored A)."""
+        """Make A act in the complex ``dtype`` (differentiably for stored A).
+
+        A stored A is converted; a matrix-free one keeps its own dtype, and a real one
+        takes the real and imaginary parts of a complex block as separate columns.
+        """
         if self.dtype == dtype:
             return
         if self.kind == "dense":
@@ -98,7 +105,7 @@ class Operator:
             self.A = csr_tensor(self.A.crow_indices(), self.A.col_indices(), self.promoted_values, self.A.shape)
             self.product_matrix = product_form(self.A)
         else:
-            self.real_on_complex = True
+            self.operand_dtype = self.dtype  # applied in its own dtype (see matmul)
         self.dtype = dtype
 
     def matmul_into(self, X, out):
