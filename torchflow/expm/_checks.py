@@ -80,6 +80,8 @@ class Operator:
                 real = self._apply(torch.view_as_real(X).reshape(n, 2 * k).to(own))
                 return torch.view_as_complex(real.to(self.dtype.to_real()).reshape(n, k, 2).contiguous())
             return self._apply(X.to(own)).to(self.dtype)
+        if isinstance(self.product_matrix, SplitComplexCSR):
+            return self.product_matrix.mm(X)
         return self.product_matrix @ X
 
     def _apply(self, X):
@@ -116,6 +118,8 @@ class Operator:
         if self.kind == "operator":
             return out.copy_(self.matmul(X))
         self.matvecs += 1
+        if isinstance(self.product_matrix, SplitComplexCSR):
+            return self.product_matrix.mm(X, out=out)
         return torch.mm(self.product_matrix, X, out=out)
 
     def values(self):
@@ -173,13 +177,49 @@ def product_form(A):
 
     Sparse × dense products read an index per stored entry; 32-bit indices make them
     about 25% faster on the CPU (|V| = 163842, 3 columns: 1.9 ms instead of 2.5 ms).
+    A complex A becomes a :class:`SplitComplexCSR`.
     """
     if A.crow_indices().dtype == torch.int32 or max(A.shape[0], A.values().numel()) >= 2**31 - 1:
-        return A.detach()
-    return torch.sparse_csr_tensor(
-        A.crow_indices().to(torch.int32), A.col_indices().to(torch.int32), A.values().detach(), A.shape,
-        check_invariants=False,
-    )
+        crow, col = A.crow_indices(), A.col_indices()
+    else:
+        crow, col = A.crow_indices().to(torch.int32), A.col_indices().to(torch.int32)
+    if A.values().is_complex():
+        return SplitComplexCSR(crow, col, A.values().detach(), A.shape)
+    return torch.sparse_csr_tensor(crow, col, A.values().detach(), A.shape, check_invariants=False)
+
+
+class SplitComplexCSR:
+    """A complex CSR as two real ones, A = A_re + i A_im (a part that is all zero is left out).
+
+    A X = A_re X + i A_im X, each a real sparse product with the (n, 2k) real view of X:
+    torch's complex sparse × dense product is about 4× slower on the CPU (n = 65536, 5
+    entries a row, one column: 9 ms against 2.3 ms for a real product with 2 columns).
+    """
+
+    def __init__(self, crow, col, values, shape):
+        values = values.clone()  # the values of a CSR have no real/imaginary views
+        self.parts = [
+            (torch.sparse_csr_tensor(crow, col, part.contiguous(), shape, check_invariants=False), factor)
+            for part, factor in ((values.real, 1), (values.imag, 1j))
+            if bool(part.ne(0).any())
+        ]
+
+    def mm(self, X, out=None):
+        """A @ X for a complex (n, k) X, into ``out`` (contiguous) when given."""
+        n, k = X.shape
+        if out is None:
+            out = torch.empty((n, k), dtype=X.dtype, device=X.device)
+        flat = torch.view_as_real(X).reshape(n, 2 * k)
+        target = torch.view_as_real(out).view(n, 2 * k)
+        if not self.parts:
+            return out.zero_()
+        (first, factor), rest = self.parts[0], self.parts[1:]
+        torch.mm(first, flat, out=target)
+        if factor != 1:
+            out.mul_(factor)
+        for part, factor in rest:
+            out.add_(torch.view_as_complex(torch.mm(part, flat).view(n, k, 2)), alpha=factor)
+        return out
 
 
 @dataclass
