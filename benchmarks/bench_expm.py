@@ -8,6 +8,9 @@ relative column error max_{i,c} ‖X̃_c(t_i) − X_c(t_i)‖ / max_i ‖X_c(t_i
 reference = krylov at tol 1e-13 with full orthogonalisation in float64, cross-checked
 against scipy's expm_multiply (the discrepancy is printed with the table).
 
+The complex row (``--dtypes complex128``): A = e^{iπ/4} D_v (a complex, non-normal CSR),
+B = X, against its own tol-1e-13 reference; scipy runs on the same complex matrix.
+
 Timing: median of ``--repeats`` runs (default 3), wall clock, one process.  Memory:
 the Krylov basis size is reported analytically, (m_max_used + 1)·n·k·bytes: torch's
 allocations are not seen by tracemalloc and ru_maxrss only ever grows.
@@ -96,9 +99,21 @@ def _to_torch_csr(matrix, dtype):
 
 
 def _to_scipy(matrix):
+    values = matrix.values()
+    values = values.clone() if values.is_complex() else values.double()
     return scipy.sparse.csr_matrix(
-        (matrix.values().double().numpy(), matrix.col_indices().numpy(), matrix.crow_indices().numpy()),
+        (values.numpy(), matrix.col_indices().numpy(), matrix.crow_indices().numpy()),
         shape=tuple(matrix.shape),
+    )
+
+
+ROTATION = complex(np.exp(1j * np.pi / 4))
+
+
+def _rotated(matrix):
+    """e^{iπ/4} D_v as a complex CSR: the complex case of the work–precision table."""
+    return torch.sparse_csr_tensor(
+        matrix.crow_indices(), matrix.col_indices(), matrix.values().to(torch.complex128) * ROTATION, matrix.shape
     )
 
 
@@ -115,7 +130,7 @@ def load_case(name):
 
 def relative_error(X, reference):
     """max_{i,c} ‖X_c(t_i) − ref_c(t_i)‖ / max_i ‖ref_c(t_i)‖ for (T, n, k) arrays."""
-    difference = np.linalg.norm(np.asarray(X, dtype=np.float64) - reference, axis=1)
+    difference = np.linalg.norm(np.asarray(X).astype(reference.dtype) - reference, axis=1)
     return float((difference / np.linalg.norm(reference, axis=1).max(0)).max())
 
 
@@ -130,11 +145,12 @@ def _timed(run, repeats):
 
 def method_runs(matrix, X, times, dtype, quick):
     """(label, run) pairs; run() returns (result as numpy (T, n, 3), products, memory note)."""
-    A = matrix.to(dtype)
+    A = _rotated(matrix) if dtype.is_complex else matrix.to(dtype)
     B = X.to(dtype)
-    t = times.to(dtype)
+    t = times.to(dtype.to_real())
     span = float(times[-1])
-    tols = [1e-5] if quick else ([1e-4, 1e-6, 1e-8, 1e-10] if dtype == torch.float64 else [1e-3, 1e-5])
+    double = dtype in (torch.float64, torch.complex128)
+    tols = [1e-5] if quick else ([1e-4, 1e-6, 1e-8, 1e-10] if double else [1e-3, 1e-5])
     runs = []
 
     def torchflow_run(method, **options):
@@ -152,15 +168,15 @@ def method_runs(matrix, X, times, dtype, quick):
         runs.append((f"krylov tol={tol:g}", torchflow_run("krylov", tol=tol)))
     for tol in tols[-2:]:
         runs.append((f"taylor tol={tol:g}", torchflow_run("taylor", tol=tol)))
-    ode_rtols = [1e-5] if quick else ([1e-5, 1e-7, 1e-9, 1e-10] if dtype == torch.float64 else [1e-3, 1e-5])
+    ode_rtols = [1e-5] if quick else ([1e-5, 1e-7, 1e-9, 1e-10] if double else [1e-3, 1e-5])
     for rtol in ode_rtols:
         atol = rtol * float(B.abs().max())
         runs.append((f"dopri5 rtol={rtol:g}", torchflow_run("ode", rtol=rtol, atol=atol)))
     for steps in [60] if quick else [120, 480]:
         options = {"ode_method": "rk4", "ode_options": {"step_size": span / steps}}
         runs.append((f"rk4 {steps} steps", torchflow_run("ode", **options)))
-    if dtype == torch.float64:
-        scipy_matrix = _to_scipy(matrix)
+    if double:
+        scipy_matrix = _to_scipy(A)
 
         def scipy_run():
             result = scipy.sparse.linalg.expm_multiply(
@@ -179,7 +195,10 @@ def benchmark_case(name, dtypes, repeats, quick):
     times = torch.linspace(0, FLOW_TIME * radius, N_TIMES, dtype=torch.float64)
     reference = expm_multiply(matrix, X, times, tol=1e-13, orth="full").numpy()
     rows = []
+    if any(dtype.is_complex for dtype in dtypes):
+        rotated_reference = expm_multiply(_rotated(matrix), X.to(torch.complex128), times, tol=1e-13, orth="full")
     for dtype in dtypes:
+        target = rotated_reference.numpy() if dtype.is_complex else reference
         for method, run in method_runs(matrix, X, times, dtype, quick):
             try:
                 seconds, (result, products, memory) = _timed(run, repeats)
@@ -197,7 +216,7 @@ def benchmark_case(name, dtypes, repeats, quick):
                     "dtype": str(dtype).replace("torch.", ""),
                     "method": method,
                     "seconds": seconds,
-                    "error": relative_error(result, reference),
+                    "error": relative_error(result, target),
                     "products": products,
                     "memory": memory,
                 }
