@@ -121,8 +121,8 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
     **options
         Passed to the method: ``"krylov"``: ``m_max``, ``orth`` ("auto" | "full" |
         "incomplete"), ``orth_window``, ``check_every``, and ``small`` ("auto" |
-        "krylov"): with "auto" (default) and no other option, a stored A with n ≤ 128, or
-        n ≤ 1024 and max|t|·‖A‖₁ ≥ n, runs the ``"dense"`` method instead where its
+        "krylov"): with "auto" (default) and no other option, a stored A with n ≤ 128 and
+        len(t)·n³ ≤ 2·10⁶, or n ≤ 1024, max|t|·‖A‖₁ ≥ n and len(t) ≤ 4, runs the ``"dense"`` method instead where its
         rounding ε·max|t|·‖A‖₁ is below tol / 10 (faster there; ``info.method`` and
         ``info.chosen`` say so); ``"taylor"``: ``max_degree``;
         ``"ode"``: ``ode_method`` (default "dopri5"), ``rtol``, ``atol``, ``ode_options``;

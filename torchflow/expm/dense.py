@@ -4,18 +4,24 @@ import torch
 from .info import ExpmInfo
 
 MAX_DENSE_SIZE = 5000
-# method="krylov" runs this method instead for a stored A up to this size ...
+# method="krylov" runs this method instead for a stored A up to this size, while
+# len(t)·n³ ≤ SMALL_WORK (one n × n exponential per time; bench_small: at n = 100 with 13
+# times Krylov takes half the time of 13 exponentials) ...
 SMALL_SIZE = 128
-# ... and up to this size when max|t|·‖A‖₁ ≥ n (a Krylov basis would need about that many blocks).
+SMALL_WORK = 2e6
+# ... and up to this size when max|t|·‖A‖₁ ≥ n (a Krylov basis would need about that many
+# blocks) for at most STIFF_TIMES times (Krylov's dense output serves many times at once).
 STIFF_SIZE = 1024
+STIFF_TIMES = 4
 
 
 def preferred(problem, tol):
     """Why the dense method beats Krylov on ``problem`` (a sentence), or None.
 
-    At n ≤ ``SMALL_SIZE`` one small exponential per time costs less than the Python
-    overhead of Krylov steps (scipy's suite: n ≤ 40); for n ≤ ``STIFF_SIZE`` with
-    max|t|·‖A‖₁ ≥ n, Krylov steps would need a basis about as large as the space.
+    At n ≤ ``SMALL_SIZE`` and len(t)·n³ ≤ ``SMALL_WORK`` one small exponential per time
+    costs less than the Python overhead of Krylov steps (scipy's suite: n ≤ 40 with up
+    to 14 times); for n ≤ ``STIFF_SIZE`` with max|t|·‖A‖₁ ≥ n and at most
+    ``STIFF_TIMES`` times, Krylov steps would need a basis about as large as the space.
     Only where the dense method's rounding level ε·max|t|·‖A‖₁ (its error estimate)
     stays below tol / 10, and never for a matrix-free A (densifying takes n products).
     """
@@ -27,9 +33,9 @@ def preferred(problem, tol):
         stiffness = max(map(abs, problem.times)) * float(operator.shifted_norm1(0.0))
     if torch.finfo(problem.dtype).eps * max(1.0, stiffness) > tol / 10:
         return None
-    if n <= SMALL_SIZE:
+    if n <= SMALL_SIZE and len(problem.times) * n**3 <= SMALL_WORK:
         return f"dense: n = {n} <= {SMALL_SIZE}"
-    if stiffness >= n:
+    if stiffness >= n and len(problem.times) <= STIFF_TIMES:
         return f"dense: max|t|·‖A‖₁ = {stiffness:.3g} >= n = {n}"
     return None
 
