@@ -7,7 +7,7 @@ import scipy.sparse
 import torch
 
 from helpers import bumpy_sphere, random_tangent_field, shared_mesh_path
-from torchflow import CovariantDerivative, TriMesh, covariant_derivative, operators
+from torchflow import CovariantDerivative, TriMesh, covariant_derivative, meshes, operators
 from torchflow.operators import NonTangentFieldWarning
 
 
@@ -294,3 +294,33 @@ def test_real_mesh_identities():
     # Skew Galerkin matrix, checked without densifying: x^T A_V D x = 0 for any x.
     x = torch.randn(mesh.n_vertices, dtype=torch.float64)
     assert abs(float(x @ (mesh.vertex_areas * (D @ x)))) < 1e-12 * float(x.abs() @ (mesh.vertex_areas * (D.to_sparse_coo().abs() @ x.abs())))
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: bumpy_sphere(),
+        lambda: meshes.grid(6, 5),
+        # Two unreferenced vertices, one before and one after the used ones.
+        lambda: TriMesh(
+            torch.tensor([[5.0, 5, 5], [0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [7, 7, 7]], dtype=torch.float64),
+            torch.tensor([[1, 2, 3], [2, 4, 3]]),
+        ),
+    ],
+    ids=["closed", "open grid", "unreferenced vertices"],
+)
+def test_covariant_derivative_pattern_is_the_canonical_one_ring_csr(make):
+    mesh = make()
+    F = mesh.faces.numpy()
+    rows = np.repeat(F, 3, axis=1).ravel()
+    cols = np.tile(F, (1, 3)).ravel()
+    expected = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(mesh.n_vertices,) * 2)
+    expected.sum_duplicates()
+    expected.sort_indices()
+    build = CovariantDerivative(mesh)
+    np.testing.assert_array_equal(build.crow_indices.numpy(), expected.indptr)
+    np.testing.assert_array_equal(build.col_indices.numpy(), expected.indices)
+    # Every face-corner pair lands on its own (row, column) slot.
+    slot_rows = np.searchsorted(expected.indptr, build.slots.numpy(), side="right") - 1
+    np.testing.assert_array_equal(slot_rows, rows)
+    np.testing.assert_array_equal(expected.indices[build.slots.numpy()], cols)

@@ -226,3 +226,30 @@ def test_boundary_of_inconsistent_mesh_still_lists_each_loop():
     flipped = torch.tensor([[0, 1, 2], [1, 2, 3]])
     loops = topology.boundary_loops(flipped)
     assert len(loops) == 1 and sorted(loops[0].tolist()) == [0, 1, 2, 3]
+
+
+FAN_CASES = {
+    "tetrahedron": TETRA,
+    "two tetrahedra pinched at a vertex": torch.cat([TETRA, TETRA + 3]),
+    "bow-tie of two triangles (two open fans)": torch.tensor([[0, 1, 2], [0, 3, 4]]),
+    "open fan and closed fan at one vertex": torch.cat([TETRA, torch.tensor([[0, 4, 5]])]),
+    "single triangle": TRIANGLE,
+}
+
+
+@pytest.mark.parametrize("name", FAN_CASES)
+def test_rotation_fans_equal_corner_graph_fans(name):
+    faces = FAN_CASES[name]
+    n_vertices = int(faces.max()) + 2  # one unreferenced vertex too
+    topo = topology.edge_topology(faces)
+    expected = topology._corner_graph_fan_count(faces, n_vertices, topo)
+    assert torch.equal(topology._rotation_fan_count(faces, n_vertices, topo), expected)
+    assert expected[-1] == 0
+
+
+@pytest.mark.parametrize("name", ["cow.obj", "teapot.obj", "camelhead.off", "bunny_scan.obj"])
+def test_rotation_fans_equal_corner_graph_fans_on_real_meshes(name):
+    vertices, faces = load_raw_mesh(name)
+    topo = topology.edge_topology(faces)
+    expected = topology._corner_graph_fan_count(faces, len(vertices), topo)
+    assert torch.equal(topology._rotation_fan_count(faces, len(vertices), topo), expected)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from . import topology
+from ._gather import gather_rows
 from .validation import MeshError, check_mesh, repair_mesh
 
 _FLOAT_DTYPES = (torch.float32, torch.float64)
@@ -79,7 +80,8 @@ class TriMesh:
         #: Operators precomputed for this mesh (e.g. the D_v pattern), keyed by name.
         self.cache = {}
         if validate:
-            check_mesh(self.vertices, self.faces)
+            # The edge table validation builds is the one the mesh keeps (see edge_topology).
+            self.__dict__["edge_topology"] = check_mesh(self.vertices, self.faces)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -172,7 +174,7 @@ class TriMesh:
     @cached_property
     def face_corners(self):
         """(|F|, 3, 3): positions of the three corners of each face."""
-        return self.vertices[self.faces]
+        return gather_rows(self.vertices, self.faces)
 
     @cached_property
     def _face_cross(self):
@@ -188,6 +190,13 @@ class TriMesh:
     def face_normals(self):
         """(|F|, 3): unit normals N, oriented by the counter-clockwise corner order."""
         return self._face_cross / (2.0 * self.face_areas).unsqueeze(1)
+
+    @cached_property
+    def hat_gradients(self):
+        """(|F|, 3, 3): gradient ∇φ_a of each corner's hat function on each face, [f, a, coordinate]."""
+        from .operators.grad import hat_gradients
+
+        return hat_gradients(self.vertices, self.faces)
 
     @cached_property
     def face_centroids(self):

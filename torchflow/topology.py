@@ -116,18 +116,22 @@ def edge_topology(faces) -> EdgeTopology:
     heads = faces[:, [1, 2, 0]].reshape(-1)
     lower = torch.minimum(tails, heads)
     upper = torch.maximum(tails, heads)
-    # One integer key per undirected edge lets torch.unique sort and deduplicate in a single pass.
+    # One integer key per undirected edge: a single stable sort groups the half-edges by edge
+    # (ascending ids within an edge), and the edge table, counts and inverse follow from it.
     stride = int(faces.max()) + 1 if faces.numel() else 1
-    keys, halfedge_edge, counts = torch.unique(
-        lower * stride + upper, sorted=True, return_inverse=True, return_counts=True
-    )
+    keys, halfedges_by_edge = torch.sort(lower * stride + upper, stable=True)
+    is_first = torch.ones_like(keys, dtype=torch.bool)
+    is_first[1:] = keys[1:] != keys[:-1]
+    edge_start = is_first.nonzero().flatten()
+    edge_of_sorted = torch.cumsum(is_first, 0) - 1
+    edge_keys = keys.index_select(0, edge_start)
     return EdgeTopology(
-        edges=torch.stack([keys // stride, keys % stride], dim=1),
-        face_edges=halfedge_edge.reshape(-1, 3),
-        edge_face_count=counts,
+        edges=torch.stack([edge_keys // stride, edge_keys % stride], dim=1),
+        face_edges=torch.empty_like(edge_of_sorted).index_copy_(0, halfedges_by_edge, edge_of_sorted).reshape(-1, 3),
+        edge_face_count=torch.diff(edge_start, append=edge_start.new_tensor([keys.numel()])),
         halfedge_forward=(tails < heads).reshape(-1, 3),
-        halfedges_by_edge=torch.argsort(halfedge_edge, stable=True),
-        edge_start=torch.cumsum(counts, 0) - counts,
+        halfedges_by_edge=halfedges_by_edge,
+        edge_start=edge_start,
     )
 
 
@@ -151,8 +155,8 @@ def face_adjacency(faces, *, topology: Optional[EdgeTopology] = None) -> torch.T
     """
     topo = _topology(faces, topology)
     starts = topo.edge_start[topo.edge_face_count == 2]
-    first = topo.halfedges_by_edge[starts]
-    second = topo.halfedges_by_edge[starts + 1]
+    first = topo.halfedges_by_edge.index_select(0, starts)
+    second = topo.halfedges_by_edge.index_select(0, starts + 1)
     return torch.stack([first // 3, second // 3], dim=1)
 
 
@@ -370,6 +374,11 @@ def vertex_fan_count(faces, n_vertices: int, *, topology: Optional[EdgeTopology]
     around ``v`` in which consecutive faces share an edge that contains ``v``. A manifold vertex has
     one fan; a pinch (bow-tie) vertex has more. Unreferenced vertices have 0.
 
+    Where every edge has at most two faces that traverse it in opposite directions (every mesh
+    ``check_mesh`` accepts), the fans are the orbits of the rotation about each vertex and are
+    counted in torch (:func:`_rotation_fan_count`); elsewhere they are the components of the graph
+    of corners that share an edge (scipy).
+
     Parameters
     ----------
     faces : (F, 3) integer tensor
@@ -383,6 +392,41 @@ def vertex_fan_count(faces, n_vertices: int, *, topology: Optional[EdgeTopology]
     """
     faces = _as_faces(faces)
     topo = _topology(faces, topology)
+    if bool((topo.edge_face_count > 2).any()) or len(inconsistent_edges(faces, topology=topo)):
+        return _corner_graph_fan_count(faces, n_vertices, topo)
+    return _rotation_fan_count(faces, n_vertices, topo)
+
+
+def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology) -> torch.Tensor:
+    """Fans as orbits of the rotation about each vertex; needs manifold, consistently oriented edges.
+
+    Corner 3f + a sits at ``faces[f, a]`` and its outgoing half-edge is 3f + a. The rotation moves a
+    corner across its outgoing half-edge v -> w to the twin w -> v, whose head is the next corner
+    at v; a boundary half-edge has no twin, and the corner maps to itself (the end of an open fan).
+    Each orbit is one fan: an open chain (counted at its end) or a closed cycle (counted at its
+    smallest corner, found by pointer doubling in log2(largest valence) gathers).
+    """
+    # index_select rather than x[index]: several times faster for large 1-D gathers on the CPU.
+    corner = torch.arange(3 * faces.shape[0], device=faces.device)
+    edge = topo.face_edges.reshape(-1)
+    start = topo.edge_start.index_select(0, edge)
+    first = topo.halfedges_by_edge.index_select(0, start)
+    second = topo.halfedges_by_edge.index_select(0, (start + 1).clamp_max(corner.numel() - 1))
+    twin = torch.where(first == corner, second, first)
+    is_manifold = topo.edge_face_count.index_select(0, edge) == 2
+    successor = torch.where(is_manifold, twin - twin % 3 + (twin % 3 + 1) % 3, corner)
+    valence = torch.bincount(faces.reshape(-1), minlength=n_vertices)
+    smallest, reach = corner, successor
+    for _ in range(max(1, int(valence.max()) - 1).bit_length()):
+        smallest = torch.minimum(smallest, smallest.index_select(0, reach))
+        reach = reach.index_select(0, reach)
+    is_end = ~is_manifold
+    counted = is_end | (~is_end.index_select(0, reach) & (smallest == corner))
+    return torch.bincount(faces.reshape(-1)[counted], minlength=n_vertices)
+
+
+def _corner_graph_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology) -> torch.Tensor:
+    """Fans as connected components of the corners that share an edge at their vertex (any mesh)."""
     n_corners = 3 * faces.shape[0]
     halfedge = torch.arange(n_corners, device=faces.device)
     # Corner 3f + a is the corner of face f at faces[f, a], the tail of half-edge 3f + a.

@@ -29,6 +29,7 @@ from typing import List, Optional, Tuple
 import torch
 
 from . import topology
+from ._gather import gather_rows
 
 __all__ = [
     "MeshError",
@@ -122,8 +123,9 @@ def _repeated_index_mask(faces: torch.Tensor) -> torch.Tensor:
 
 def _bbox_diag(vertices: torch.Tensor, faces: torch.Tensor) -> float:
     """Bounding-box diagonal of the referenced vertices with finite positions."""
-    points = vertices.detach().double()[torch.unique(faces)]
-    points = points[torch.isfinite(points).all(dim=1)]
+    referenced = torch.bincount(faces.reshape(-1), minlength=vertices.shape[0]) > 0
+    points = vertices.detach().double()
+    points = points[referenced & torch.isfinite(points).all(dim=1)]
     if len(points) == 0:
         return float("nan")
     return float(torch.linalg.vector_norm(points.max(dim=0).values - points.min(dim=0).values))
@@ -131,7 +133,7 @@ def _bbox_diag(vertices: torch.Tensor, faces: torch.Tensor) -> float:
 
 def _face_cross(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """(F, 3) float64: (x1 - x0) x (x2 - x0); its norm is twice the face area."""
-    corners = vertices.detach().double()[faces]
+    corners = vertices.detach().double().index_select(0, faces.reshape(-1)).view(-1, 3, 3)
     return torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=1)
 
 
@@ -146,8 +148,8 @@ def _fold_overs(face_cross: torch.Tensor, adjacency: torch.Tensor, fold_cos: flo
     """Neighbouring face pairs (K, 2) whose unit normals have cosine < fold_cos, and those cosines."""
     # Zero-area faces get a zero normal (cosine 0), so they never count as folds: they are
     # reported as degenerate instead.
-    normals = torch.nn.functional.normalize(face_cross, dim=1)
-    cosines = (normals[adjacency[:, 0]] * normals[adjacency[:, 1]]).sum(dim=1)
+    normals = gather_rows(torch.nn.functional.normalize(face_cross, dim=1), adjacency)
+    cosines = (normals[:, 0] * normals[:, 1]).sum(dim=1)
     folded = cosines < fold_cos
     return adjacency[folded], cosines[folded]
 
@@ -200,10 +202,13 @@ def _fold_caution(pairs: torch.Tensor, cosines: torch.Tensor, fold_cos: float) -
     )
 
 
-def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9) -> None:
+def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9) -> topology.EdgeTopology:
     """Raise on meshes the flow cannot be computed on; warn on ones where it may misbehave.
 
     Sizes: vertices (V, 3) float32/float64, faces (F, 3) integer.
+
+    Returns the edge table it built (``topology.edge_topology(faces)``), which
+    :class:`~torchflow.TriMesh` keeps, so that validation is the one pass over the topology.
 
     Parameters
     ----------
@@ -285,6 +290,7 @@ def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9)
         _raise_if_any(cautions)
     for caution in cautions:
         warnings.warn(caution, MeshWarning, stacklevel=2)
+    return topo
 
 
 @dataclass

@@ -7,7 +7,8 @@ mean norm becomes 1.
 """
 import torch
 
-from ..operators import grad
+from .._gather import gather_rows
+from ..operators import hat_gradients
 
 
 def _check_vertex_function(mesh, f):
@@ -23,9 +24,15 @@ def _check_face_vectors(mesh, v, name="v"):
 
 
 def gradient(mesh, f):
-    """grad f: (|V|,) vertex function → (|F|, 3) tangent field (constant per face)."""
+    """grad f: (|V|,) vertex function → (|F|, 3) tangent field (constant per face).
+
+    (grad f)_f = Σ_a f(f_a) ∇φ_a, the rows of :func:`torchflow.operators.grad` without
+    assembling that 3|F| × |V| matrix.
+    """
     _check_vertex_function(mesh, f)
-    return (grad(mesh) @ f.to(mesh.dtype)).view(-1, 3)
+    # A mesh whose positions require grad gets fresh gradients, so each call has its own graph.
+    gradients = hat_gradients(mesh.vertices, mesh.faces) if mesh.vertices.requires_grad else mesh.hat_gradients
+    return torch.einsum("fac,fa->fc", gradients, gather_rows(f.to(mesh.dtype), mesh.faces))
 
 
 def rotate(mesh, v):

@@ -7,7 +7,8 @@ face and averages back to the vertices with the area weights of I_FV:
 
     (D_v u)_p = Σ_{f ∋ p} A_f / (3 A_V(p)) ⟨v_f, Σ_b u(f_b) ∇φ_b⟩.
 
-The sparsity pattern is the 1-ring (about 7 non-zeros per row on a regular mesh).
+The sparsity pattern is the 1-ring (about 7 non-zeros per row on a regular mesh),
+read off the mesh's edge table.
 A_V D_v is the Galerkin matrix C_pq = ∫ φ_p ⟨v, ∇φ_q⟩, which is exactly skew-symmetric
 for a discretely divergence-free field such as J grad f; constants are in its kernel.
 
@@ -19,6 +20,7 @@ import warnings
 
 import torch
 
+from .._gather import gather_rows
 from ._sparse import csr_tensor
 from .face_to_vertex import face_to_vertex_weights
 from .grad import hat_gradients
@@ -99,13 +101,7 @@ class CovariantDerivative:
 
     def __init__(self, mesh):
         self.mesh = mesh
-        n_vertices, n_faces = mesh.n_vertices, mesh.n_faces
-        rows = mesh.faces.view(n_faces, 3, 1).expand(n_faces, 3, 3)
-        cols = mesh.faces.view(n_faces, 1, 3).expand(n_faces, 3, 3)
-        keys, self.slots = torch.unique((rows * n_vertices + cols).reshape(-1), sorted=True, return_inverse=True)
-        self.col_indices = keys % n_vertices
-        row_counts = torch.bincount(keys // n_vertices, minlength=n_vertices)
-        self.crow_indices = torch.cat([row_counts.new_zeros(1), torch.cumsum(row_counts, 0)])
+        self.crow_indices, self.col_indices, self.slots = _one_ring_pattern(mesh)
         self._cached_geometry = None if mesh.vertices.requires_grad else self._geometry(mesh.vertices)
 
     @classmethod
@@ -120,12 +116,9 @@ class CovariantDerivative:
         return self.col_indices.shape[0]
 
     def _geometry(self, vertices):
-        faces = self.mesh.faces
         if vertices is self.mesh.vertices:
-            weights = face_to_vertex_weights(self.mesh)
-        else:
-            weights = face_to_vertex_weights(self.mesh.with_vertices(vertices))
-        return hat_gradients(vertices, faces), weights
+            return self.mesh.hat_gradients, face_to_vertex_weights(self.mesh)
+        return hat_gradients(vertices, self.mesh.faces), face_to_vertex_weights(self.mesh.with_vertices(vertices))
 
     def __call__(self, v, *, vertices=None, strict=False, check=True):
         """D_v as a ``torch.sparse_csr`` tensor of shape (|V|, |V|).
@@ -156,6 +149,56 @@ class CovariantDerivative:
         values = contributions.new_zeros(self.nnz).index_add(0, self.slots, contributions.reshape(-1))
         n = self.mesh.n_vertices
         return csr_tensor(self.crow_indices, self.col_indices, values, (n, n))
+
+
+def _one_ring_pattern(mesh):
+    """CSR pattern of the 1-ring and the slot of each of the 9|F| face-corner pairs.
+
+    Row p holds the lower neighbours q < p, then p itself (if a face uses it), then the
+    upper neighbours q > p: already in column order, so the pattern comes from the mesh's
+    sorted edge table and one stable sort of |E| keys, not from sorting the 9|F| pairs.
+
+    Returns
+    -------
+    crow_indices : (|V| + 1,) long
+    col_indices : (nnz,) long, nnz = 2|E| + #referenced vertices
+    slots : (9|F|,) long, the CSR position of pair (f, a, b) at 9f + 3a + b, i.e. of
+        row faces[f, a] and column faces[f, b]
+    """
+    topo, faces, n = mesh.edge_topology, mesh.faces, mesh.n_vertices
+    device = faces.device
+    lower, upper = topo.edges[:, 0], topo.edges[:, 1]
+    n_upper = torch.bincount(lower, minlength=n)
+    n_lower = torch.bincount(upper, minlength=n)
+    has_diagonal = (torch.bincount(faces.reshape(-1), minlength=n) > 0).long()
+    row_counts = n_lower + has_diagonal + n_upper
+    crow = torch.cat([row_counts.new_zeros(1), torch.cumsum(row_counts, 0)])
+    row_start = crow[:-1]
+    edge_id = torch.arange(topo.n_edges, device=device)
+    # Edges are sorted by (lower, upper): row `lower`'s upper neighbours come in column order.
+    upper_slot = (gather_rows(row_start + n_lower + has_diagonal, lower) + edge_id
+                  - gather_rows(torch.cumsum(n_upper, 0) - n_upper, lower))
+    # A stable sort by `upper` orders the edges by (upper, lower): row `upper`'s lower neighbours.
+    by_upper = torch.sort(upper, stable=True).indices
+    rank = edge_id - gather_rows(torch.cumsum(n_lower, 0) - n_lower, gather_rows(upper, by_upper))
+    lower_slot = torch.empty_like(edge_id).index_copy_(0, by_upper, gather_rows(row_start, gather_rows(upper, by_upper)) + rank)
+    diagonal_slot = row_start + n_lower
+
+    col = torch.empty(int(crow[-1]), dtype=torch.long, device=device)
+    col.index_copy_(0, upper_slot, upper).index_copy_(0, lower_slot, lower)
+    referenced = has_diagonal.nonzero().flatten()
+    col.index_copy_(0, gather_rows(diagonal_slot, referenced), referenced)
+
+    # Half-edge a -> a+1 of face f lies on edge face_edges[f, a], forward when faces[f, a] is the lower end.
+    up, down = gather_rows(upper_slot, topo.face_edges), gather_rows(lower_slot, topo.face_edges)
+    along = torch.where(topo.halfedge_forward, up, down)      # slot of (faces[f, a], faces[f, a+1])
+    against = torch.where(topo.halfedge_forward, down, up)    # slot of (faces[f, a+1], faces[f, a])
+    corner, following = torch.arange(3, device=device), torch.tensor([1, 2, 0], device=device)
+    slots = torch.empty((faces.shape[0], 3, 3), dtype=torch.long, device=device)
+    slots[:, corner, corner] = gather_rows(diagonal_slot, faces)
+    slots[:, corner, following] = along
+    slots[:, following, corner] = against
+    return crow, col, slots.reshape(-1)
 
 
 def covariant_derivative(mesh, v, *, strict=False):

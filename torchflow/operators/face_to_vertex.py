@@ -6,12 +6,13 @@ are empty).
 """
 import torch
 
+from .._gather import gather_rows
 from ._sparse import csr_from_triplets
 
 
 def face_to_vertex_weights(mesh):
     """(|F|, 3): I_FV(f_a, f) for each face f and corner a."""
-    return mesh.face_areas.view(-1, 1) / (3.0 * mesh.vertex_areas[mesh.faces])
+    return mesh.face_areas.view(-1, 1) / (3.0 * gather_rows(mesh.vertex_areas, mesh.faces))
 
 
 def face_to_vertex(mesh):

@@ -12,7 +12,17 @@ the per-face gradient and a face field v of shape (|F|, 3) matches ``v.reshape(-
 """
 import torch
 
+from .._gather import gather_rows
 from ._sparse import face_corner_csr
+
+
+def _rotated_edges_and_double_areas(vertices, faces):
+    corners = gather_rows(vertices, faces)
+    opposite = corners.roll(1, dims=1) - corners.roll(-1, dims=1)  # x_{a+2} − x_{a+1}
+    cross = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    double_area = torch.linalg.vector_norm(cross, dim=1, keepdim=True)
+    normals = cross / double_area
+    return torch.linalg.cross(normals.unsqueeze(1).expand_as(opposite), opposite, dim=2), double_area
 
 
 def rotated_edges(vertices, faces):
@@ -20,11 +30,7 @@ def rotated_edges(vertices, faces):
 
     Its length is |e_a|; it points into the triangle, towards corner a.
     """
-    corners = vertices[faces]
-    opposite = corners[:, [2, 0, 1]] - corners[:, [1, 2, 0]]
-    cross = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    normals = cross / torch.linalg.vector_norm(cross, dim=1, keepdim=True)
-    return torch.linalg.cross(normals.unsqueeze(1).expand_as(opposite), opposite, dim=2)
+    return _rotated_edges_and_double_areas(vertices, faces)[0]
 
 
 def hat_gradients(vertices, faces):
@@ -32,11 +38,8 @@ def hat_gradients(vertices, faces):
 
     Differentiable with respect to ``vertices``.
     """
-    corners = vertices[faces]
-    double_area = torch.linalg.vector_norm(
-        torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), dim=1
-    )
-    return rotated_edges(vertices, faces) / double_area.view(-1, 1, 1)
+    rotated, double_area = _rotated_edges_and_double_areas(vertices, faces)
+    return rotated / double_area.unsqueeze(2)
 
 
 def grad(mesh):
