@@ -10,8 +10,8 @@ drift off it, and on meshes with folded or very irregular triangles the flow can
 up (thesis Fig. 6.12). Two checks make that visible instead of silent:
 
 * always (cheap, on the device): a flowline cannot move further from its start than
-  s · max_f |v_f| along the surface, so a sample with |X_p(s) − X_p(0)| above
-  s · max|v| + ``escape_factor`` · ℓ_p (ℓ_p the mean edge length at p) has escaped;
+  s · max_f |v_f| along the surface, so a sample with a coordinate of X_p(s) − X_p(0)
+  above s · max|v| + ``escape_factor`` · ℓ_p (ℓ_p the mean edge length at p) has escaped;
 * on request, :meth:`Flowlines.distance_to_surface` (closest points through trimesh,
   on the CPU: about 40 µs a sample) and :meth:`Flowlines.off_surface`, which flags
   samples further than ``factor`` · ℓ_p from the mesh.
@@ -224,19 +224,27 @@ def flowlines(
 def escaped_flowlines(mesh, v, points, times, *, factor=1.0):
     """(|V|,) bool: flowlines with a sample beyond the speed bound, with a warning.
 
-    Sample i of flowline p has escaped when it is not finite or when
-    |points[i, p] − X_p| > |times[i]| · max_f |v_f| + factor · ℓ_p, ℓ_p the mean length
-    of the edges at p: no path on the surface at speed ≤ max|v| gets that far.
+    Sample i of flowline p has escaped when it is not finite or when a coordinate of its
+    displacement exceeds the bound, max_c |points[i, p, c] − X_p,c| > |times[i]| · max_f |v_f|
+    + factor · ℓ_p, ℓ_p the mean length of the edges at p: no path on the surface at speed
+    ≤ max|v| gets that far. (The largest coordinate is at most the Euclidean distance, so a
+    flagged flowline has certainly escaped; escapes grow exponentially, so the √3 between the
+    two norms loses none in practice, and the test runs as one elementwise pass per sample.)
 
     Parameters
     ----------
     v : (|F|, 3) tensor; points : (n, |V|, 3) tensor; times : (n,) tensor
     """
     speed = torch.linalg.vector_norm(v.detach(), dim=1).max()
-    travelled = torch.linalg.vector_norm(points.detach() - mesh.vertices.detach(), dim=2)
-    allowed = times.detach().abs().unsqueeze(1) * speed + factor * mesh.local_edge_lengths
+    start = mesh.vertices.detach().reshape(-1)
+    farthest = torch.full_like(start, -math.inf)
+    displacement = torch.empty_like(start)
+    for sample, time in zip(points.detach(), times.detach().abs()):
+        torch.sub(sample.reshape(-1), start, out=displacement).abs_().sub_(time * speed)
+        # maximum propagates NaN, so non-finite samples count as escaped.
+        torch.maximum(farthest, displacement, out=farthest)
     # Written as not-within so that NaN samples count as escaped too.
-    escaped = (~(travelled <= allowed)).any(0)
+    escaped = ~(farthest.view(-1, 3).amax(1) <= factor * mesh.local_edge_lengths)
     count = int(escaped.sum())
     if count:
         first = torch.nonzero(escaped).flatten()[:5].tolist()
