@@ -71,7 +71,7 @@ METHODS = {
 }
 
 
-def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_info=False, **options):
+def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_info=False, out=None, **options):
     r"""X(t_i) = exp(t_i A) B for a time or a grid of times.
 
     Parameters
@@ -110,9 +110,14 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         atol = rtol·max|B| for its local error control.
     return_info : bool
         Also return an :class:`ExpmInfo` with the work done and the error estimate.
+    out : tensor, optional
+        Where to write the result: a contiguous tensor of the result's shape on B's
+        device, of B's dtype or narrower (float32 samples of a float64 solve: the solve
+        runs in float64 and each sample is rounded once, as it is written). Returned
+        (viewed to the result's shape). Not with inputs that require grad.
     **options
-        Passed to the method: ``"krylov"``: ``m_max``, ``orth`` ("auto" | "full" |
-        "incomplete"), ``orth_window``, ``check_every``; ``"taylor"``: ``max_degree``;
+        Passed to the method: ``"krylov"``: ``m_max``, ``max_memory``, ``orth`` ("auto" |
+        "full" | "incomplete"), ``orth_window``, ``check_every``; ``"taylor"``: ``max_degree``;
         ``"ode"``: ``ode_method`` (default "dopri5"), ``rtol``, ``atol``, ``ode_options``;
         ``"dense"``: ``max_size``.
 
@@ -140,7 +145,7 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
     if adjoint not in ADJOINTS:
         raise ValueError(f"unknown adjoint {adjoint!r}; choose one of {ADJOINTS}")
-    problem = make_problem(A, B, t)
+    problem = make_problem(A, B, t, out)
     if adjoint == "chebyshev" and problem.operator.kind == "operator":
         raise ValueError(
             "adjoint='chebyshev' needs the entries of A (a sparse or dense tensor) to bound its field "
@@ -148,6 +153,8 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         )
     tolerance = default_tol(problem.dtype, tol)
     if requires_grad(problem, t):
+        if out is not None:
+            raise ValueError("out= cannot be used when A, B or t require grad (the result would not be differentiable)")
         result, info = differentiable_solve(METHODS[method], problem, t, tolerance, options, adjoint)
     else:
         result, info = METHODS[method](problem, tolerance, **options)

@@ -166,14 +166,23 @@ class Problem:
     zero_indices: List[int]
     scalar_time: bool
     vector_B: bool
+    out: Optional[torch.Tensor] = None
 
     @property
     def dtype(self):
         return self.B.dtype
 
     def new_result(self):
-        """(len(t), n, k) output buffer with X(0) = B already written where t_i = 0."""
-        result = torch.empty((len(self.times),) + tuple(self.B.shape), dtype=self.B.dtype, device=self.B.device)
+        """(len(t), n, k) output buffer with X(0) = B already written where t_i = 0.
+
+        The caller's ``out`` (viewed as (len(t), n, k)) when one was given; its dtype may be
+        narrower than the solve's (float32 samples of a float64 solve).
+        """
+        shape = (len(self.times),) + tuple(self.B.shape)
+        if self.out is None:
+            result = torch.empty(shape, dtype=self.B.dtype, device=self.B.device)
+        else:
+            result = self.out.view(shape)
         for i in self.zero_indices:
             result[i] = self.B
         return result
@@ -238,7 +247,27 @@ def _sweeps(times):
     return sweeps, [i for i, x in enumerate(times) if x == 0]
 
 
-def make_problem(A, B, t):
+def _check_out(out, B, n_times, scalar_time):
+    """``out`` must be a contiguous tensor of the result's shape, on B's device, of a float dtype no wider than B's."""
+    if out is None:
+        return None
+    if not isinstance(out, torch.Tensor) or out.layout != torch.strided:
+        raise TypeError(f"out must be a dense torch.Tensor, got {type(out).__name__}")
+    expected = tuple(B.shape) if scalar_time else (n_times,) + tuple(B.shape)
+    if tuple(out.shape) != expected:
+        raise ValueError(f"out must have the result's shape {expected}, got {tuple(out.shape)}")
+    if out.dtype not in (torch.float32, torch.float64) or out.element_size() > B.element_size():
+        raise TypeError(f"out must be float32 or float64 and no wider than B ({B.dtype}), got {out.dtype}")
+    if out.device != B.device:
+        raise ValueError(f"out is on {out.device} but B is on {B.device}")
+    if not out.is_contiguous():
+        raise ValueError("out must be contiguous")
+    if out.requires_grad:
+        raise ValueError("out= cannot be used with tensors that require grad (the result would not be differentiable)")
+    return out
+
+
+def make_problem(A, B, t, out=None):
     """Validate the inputs of :func:`expm_multiply` and return a :class:`Problem`."""
     operator = Operator(A)
     if not isinstance(B, torch.Tensor):
@@ -262,10 +291,11 @@ def make_problem(A, B, t):
     _check_finite("A", operator.values())
     _check_finite("B", B)
     times, scalar = _time_grid(t, B.dtype, B.device)
+    out = _check_out(out, B, len(times), scalar)
     sweeps, zero_indices = _sweeps(times)
     vector_B = B.ndim == 1
     matrix_B = B.unsqueeze(1) if vector_B else B
-    return Problem(operator, matrix_B, times, sweeps, zero_indices, scalar, vector_B)
+    return Problem(operator, matrix_B, times, sweeps, zero_indices, scalar, vector_B, out)
 
 
 def trusted_problem(operator, B, times):

@@ -32,6 +32,11 @@ class ExpmInfo:
     orthogonalization : str or None
         For ``"krylov"``: the Gram–Schmidt variant that produced the last step
         (``"incomplete"`` or ``"full"``; ``orth="auto"`` starts incomplete and may switch).
+    krylov_m_max : int or None
+        For ``"krylov"``: the largest basis a step could use.
+    krylov_m_max_reason : str or None
+        Why that size: the ``m_max`` default or option, n (the whole space), or the
+        memory budget (``max_memory``), with the figures.
     adjoint : str or None
         Set by the backward of a differentiable call: ``"chebyshev (degree d)"`` or
         ``"solver"`` (see ``adjoint`` of :func:`~torchflow.expm.expm_multiply`).
@@ -46,4 +51,6 @@ class ExpmInfo:
     error_estimate: Optional[float] = None
     error_estimates: Optional[torch.Tensor] = None
     orthogonalization: Optional[str] = None
+    krylov_m_max: Optional[int] = None
+    krylov_m_max_reason: Optional[str] = None
     adjoint: Optional[str] = None

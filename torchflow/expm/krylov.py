@@ -56,6 +56,7 @@ import torch
 
 from . import workspace
 from .info import ExpmInfo
+from .memory import basis_size
 
 ORTHOGONALIZATIONS = ("auto", "full", "incomplete")
 
@@ -185,7 +186,9 @@ class _Arnoldi:
         return out
 
 
-def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2, check_every=4, observer=None):
+def expm_multiply_krylov(
+    problem, tol, *, m_max=None, max_memory="auto", orth="auto", orth_window=2, check_every=4, observer=None
+):
     """exp(t_i A) B for every t_i of the grid by adaptive Krylov steps with dense output.
 
     Parameters
@@ -201,6 +204,14 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
         ever touched (and resident): at |V| = 163842 a 30-time flowline grid over
         0.2 r_M takes one step of 44–77 blocks instead of two of ≤ 64, fewer products
         and, under autograd, no basis to rebuild in the backward.
+    max_memory : int, float, "auto" or None
+        Bytes the basis may take: m_max is lowered to the blocks of n × k that fit
+        ((m_max + 1)·n·k elements), and the steps shorten to match (several short steps
+        on a small basis instead of one long one, as in KIOPS), at the same tolerance
+        and with the same error estimate. ``"auto"`` (default): a quarter of the memory
+        available when the call starts (:func:`.memory.available_memory`), at least 8
+        blocks; None: no limit. ``info.krylov_m_max`` and ``info.krylov_m_max_reason``
+        say what was chosen and why.
     orth : {"auto", "full", "incomplete"}
         ``"full"``: CGS2 against the whole basis (Arnoldi). ``"incomplete"``: one pass
         against the last ``orth_window`` vectors (a Lanczos-like short recurrence, exact
@@ -242,7 +253,8 @@ def expm_multiply_krylov(problem, tol, *, m_max=None, orth="auto", orth_window=2
     info = ExpmInfo("krylov", tol, orthogonalization="full" if full else "incomplete")
     estimates = torch.zeros(len(problem.times), dtype=torch.float64)
     if n and k and problem.sweeps:
-        size = min(int(m_max), n)
+        size, info.krylov_m_max_reason = basis_size(int(m_max), n, k, operator.dtype, operator.device, max_memory)
+        info.krylov_m_max = size
         stepper = _Stepper(operator.dtype, tol, orth, int(orth_window), int(check_every), info)
         try:
             for sweep in problem.sweeps:
@@ -371,13 +383,14 @@ class _Stepper:
             kept[start:stop, :size] = True
             written = outputs[start:stop]
             block = coefficients[start:stop, :size]
-            if len(written) == stop - start and written == list(range(written[0], written[0] + len(written))):
+            consecutive = len(written) == stop - start and written == list(range(written[0], written[0] + len(written)))
+            if consecutive and result.dtype == self.arnoldi.dtype:
                 # Consecutive outputs: the product lands in the result directly.
                 values = self.arnoldi.combine(block, out=result[written[0]:written[-1] + 1])
             else:
                 values = self.arnoldi.combine(block)
                 if written:
-                    result[written] = values[: len(written)]
+                    result[written] = values[: len(written)].to(result.dtype)
         dropped = torch.where(kept, 0.0, coefficients.abs()).sum(1).max() * self.spread
         return values[-1], dropped
 
