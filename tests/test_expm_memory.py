@@ -11,7 +11,7 @@ import torch
 
 from torchflow import covariant_derivative, fields, meshes
 from torchflow.expm import expm_multiply
-from torchflow.expm.memory import MIN_BLOCKS, available_memory, basis_size
+from torchflow.expm.memory import AUTO_FRACTION, MIN_BLOCKS, available_memory, basis_size
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -70,7 +70,7 @@ def test_basis_size_rules():
     assert size == MIN_BLOCKS and "room for" in reason  # 8 blocks fit, floored at MIN_BLOCKS
     assert basis_size(50, 1000, 2, torch.float64, "cpu", 1e12) == (50, "m_max = 50")
     size, _ = basis_size(1000, 10**6, 3, torch.float64, "cpu", "auto")
-    assert (size + 1) * 3 * 10**6 * 8 <= max(0.25 * available_memory("cpu"), (MIN_BLOCKS + 1) * 24e6)
+    assert (size + 1) * 3 * 10**6 * 8 <= max(AUTO_FRACTION * available_memory("cpu"), (MIN_BLOCKS + 1) * 24e6)
     for bad in (0, -5, "lots", True):
         with pytest.raises(ValueError, match="max_memory"):
             basis_size(10, 100, 1, torch.float64, "cpu", bad)
@@ -120,3 +120,21 @@ def test_out_is_refused_under_autograd():
     B_t = torch.from_numpy(B).requires_grad_()
     with pytest.raises(ValueError, match="require grad"):
         expm_multiply(_torch_csr(A), B_t, torch.linspace(0, 0.2, 6, dtype=torch.float64), out=torch.empty(6, 60, 3, dtype=torch.float64))
+
+
+def test_flowlines_write_float32_samples_into_out():
+    from torchflow import flowlines
+
+    mesh = meshes.icosphere(3)
+    v = fields.normalize(mesh, fields.gradient(mesh, mesh.vertices[:, 2]))[0]
+    expected = flowlines(mesh, v, 0.1, n=6, tol=1e-12).points
+    lines = flowlines(mesh, v, 0.1, n=6, tol=1e-12, sample_dtype=torch.float32)
+    assert lines.points.dtype == torch.float32
+    torch.testing.assert_close(lines.points, expected.float(), rtol=2**-24, atol=1e-30)
+    out = torch.empty(6, mesh.n_vertices, 3, dtype=torch.float64)
+    assert flowlines(mesh, v, 0.1, n=6, tol=1e-12, out=out).points.data_ptr() == out.data_ptr()
+    torch.testing.assert_close(out, expected, rtol=0, atol=0)
+    with pytest.raises(TypeError, match="sample_dtype"):
+        flowlines(mesh, v, 0.1, n=6, sample_dtype=torch.float16)
+    with pytest.raises(TypeError, match="out has dtype"):
+        flowlines(mesh, v, 0.1, n=6, out=out, sample_dtype=torch.float32)

@@ -171,6 +171,8 @@ def flowlines(
     project=False,
     escape_factor=1.0,
     operator=None,
+    out=None,
+    sample_dtype=None,
     **options,
 ):
     """Flowlines of the face field ``v`` from every vertex, X(s) = exp(s D_v) X.
@@ -204,6 +206,13 @@ def flowlines(
     operator : CovariantDerivative, optional
         The D_v builder; default the one cached on the mesh
         (:meth:`CovariantDerivative.of`), so the pattern is computed once per mesh.
+    out : (n, |V|, 3) tensor, optional
+        Where to write the samples (reused across calls, e.g. at millions of vertices,
+        where the samples are the largest array: 1.9 GB for 30 samples of 2.6M vertices
+        in float64). Of the mesh's dtype or float32, contiguous, on the mesh's device.
+    sample_dtype : torch.dtype, optional
+        float32 samples of a float64 solve (half the memory; each sample rounded once).
+        Default: the mesh's dtype, or ``out``'s.
 
     Returns
     -------
@@ -211,9 +220,17 @@ def flowlines(
         ``.points`` has shape (n, |V|, 3).
     """
     sample_times = _sample_times(mesh, t, n, times)
+    if sample_dtype is not None and out is None:
+        if sample_dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"sample_dtype must be torch.float32 or torch.float64, got {sample_dtype}")
+        out = torch.empty((len(sample_times), mesh.n_vertices, 3), dtype=sample_dtype, device=mesh.device)
+    elif sample_dtype is not None and out.dtype != sample_dtype:
+        raise TypeError(f"out has dtype {out.dtype} but sample_dtype is {sample_dtype}; give one of them")
     build = CovariantDerivative.of(mesh) if operator is None else operator
     D = build(v, strict=strict)
-    points, info = expm_multiply(D, mesh.vertices, sample_times, method=method, tol=tol, return_info=True, **options)
+    points, info = expm_multiply(
+        D, mesh.vertices, sample_times, method=method, tol=tol, return_info=True, out=out, **options
+    )
     escaped = escaped_flowlines(mesh, v, points, sample_times, factor=escape_factor)
     distances = None
     if project:

@@ -10,7 +10,7 @@ import os
 import torch
 
 #: Fraction of the available memory the basis may take under ``max_memory="auto"``.
-AUTO_FRACTION = 0.25
+AUTO_FRACTION = 0.125
 #: Fewest blocks a memory budget may leave (below that, steps become too short to pay).
 MIN_BLOCKS = 8
 
