@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from helpers import random_tangent_field
-from torchflow import fields, meshes
+from torchflow import fields, meshes, operators
 
 
 def test_gradient_of_linear_function_is_projected_constant(bumpy):
@@ -106,3 +106,30 @@ def test_exact_sphere_flows(kind):
     torch.testing.assert_close((flow[1] - flow[0]) / h, case.beta * expected, rtol=0, atol=1e-5)
     # β normalizes the smooth field: the mean of |∇Z| = sin θ over the sphere is π/4.
     assert math.isclose(case.beta, 4 / math.pi, rel_tol=2e-2)
+
+
+def test_gradient_of_several_functions_matches_the_grad_operator(bumpy):
+    functions = torch.randn(bumpy.n_vertices, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    expected = (operators.grad(bumpy) @ functions).view(bumpy.n_faces, 3, 4)
+    torch.testing.assert_close(fields.gradient(bumpy, functions), expected, rtol=0, atol=1e-12)
+    torch.testing.assert_close(fields.gradient(bumpy, functions[:, 2]), expected[..., 2], rtol=0, atol=1e-12)
+
+
+def test_eigenpairs_disk_cache_is_read_back_and_keyed_by_the_mesh(tmp_path, monkeypatch):
+    from torchflow.fields import spectral
+
+    mesh = meshes.icosphere(2)
+    values, vectors = fields.laplace_beltrami_eigenpairs(mesh, 6, cache_dir=tmp_path)
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert len(files) == 1 and files[0].endswith("-7.npz")
+    # A new mesh object with the same arrays reads the file instead of solving.
+    monkeypatch.setattr(spectral, "_solve_eigenpairs", lambda *args: pytest.fail("solved instead of reading the cache"))
+    same = meshes.icosphere(2)
+    cached_values, cached_vectors = fields.laplace_beltrami_eigenpairs(same, 4, cache_dir=tmp_path)
+    torch.testing.assert_close(cached_values, values[:5], rtol=0, atol=0)
+    torch.testing.assert_close(cached_vectors, vectors[:, :5], rtol=0, atol=0)
+    # Moved vertices are another mesh: another key, so a solve is asked for.
+    moved = same.with_vertices(same.vertices * 1.5)
+    with pytest.raises(pytest.fail.Exception, match="solved instead"):
+        fields.laplace_beltrami_eigenpairs(moved, 4, cache_dir=tmp_path)
+    assert spectral.mesh_hash(moved) != spectral.mesh_hash(same)

@@ -12,9 +12,11 @@ from ..operators import hat_gradients
 
 
 def _check_vertex_function(mesh, f):
-    if not isinstance(f, torch.Tensor) or f.shape != (mesh.n_vertices,):
+    if not isinstance(f, torch.Tensor) or f.ndim not in (1, 2) or f.shape[0] != mesh.n_vertices:
         shape = tuple(f.shape) if isinstance(f, torch.Tensor) else type(f).__name__
-        raise ValueError(f"f must be a tensor of shape (|V|,) = ({mesh.n_vertices},), got {shape}")
+        raise ValueError(
+            f"f must be a tensor of shape (|V|,) = ({mesh.n_vertices},) or (|V|, k), got {shape}"
+        )
 
 
 def _check_face_vectors(mesh, v, name="v"):
@@ -27,12 +29,13 @@ def gradient(mesh, f):
     """grad f: (|V|,) vertex function → (|F|, 3) tangent field (constant per face).
 
     (grad f)_f = Σ_a f(f_a) ∇φ_a, the rows of :func:`torchflow.operators.grad` without
-    assembling that 3|F| × |V| matrix.
+    assembling that 3|F| × |V| matrix. Several functions at once: (|V|, k) → (|F|, 3, k).
     """
     _check_vertex_function(mesh, f)
     # A mesh whose positions require grad gets fresh gradients, so each call has its own graph.
     gradients = hat_gradients(mesh.vertices, mesh.faces) if mesh.vertices.requires_grad else mesh.hat_gradients
-    return torch.einsum("fac,fa->fc", gradients, gather_rows(f.to(mesh.dtype), mesh.faces))
+    values = gather_rows(f.to(mesh.dtype), mesh.faces)
+    return torch.einsum("fac,fa...->fc...", gradients, values)
 
 
 def rotate(mesh, v):

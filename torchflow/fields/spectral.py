@@ -2,29 +2,106 @@
 
 L φ_k = λ_k A_V φ_k with the cotangent Laplacian L and the lumped mass A_V, solved by
 scipy's ``eigsh`` in shift-invert mode (a well-kept sparse eigensolver; this runs once
-per mesh on the CPU and the result is cached on the mesh and moved to its device).
+per mesh on the CPU and the result is cached on the mesh and moved to its device, and,
+with ``cache_dir``, on disk between runs: 100 eigenpairs of a 2.6M-vertex mesh take
+minutes).
 
     v_LB = β Σ_{k=1..K} (α_k grad φ_k + β_k J grad φ_k),   α_k, β_k ~ U(−0.5, 0.5),
 
 normalized to unit area-weighted mean norm (the constant φ_0 is skipped: its gradient
 vanishes).
 """
+import hashlib
+import os
+import tempfile
 import weakref
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
-from ..operators import cotan_laplacian, grad
+from ..operators import cotan_laplacian
 from ..operators._sparse import to_scipy
-from .basic import normalize
+from .basic import gradient, normalize
 
 _EIGEN_CACHE = weakref.WeakKeyDictionary()
 
 
-def laplace_beltrami_eigenpairs(mesh, k):
+def mesh_hash(mesh):
+    """A hex digest of the mesh's vertex positions (as float64) and faces: the disk-cache key."""
+    digest = hashlib.sha256()
+    digest.update(mesh.vertices.detach().to("cpu", torch.float64).contiguous().numpy().tobytes())
+    digest.update(mesh.faces.to("cpu").contiguous().numpy().tobytes())
+    return digest.hexdigest()[:24]
+
+
+def _cache_files(cache_dir, key):
+    """Eigenpair files of the mesh with this key, as (number of pairs, path)."""
+    found = []
+    for path in Path(cache_dir).glob(f"lb-eigenpairs-{key}-*.npz"):
+        count = path.stem.rsplit("-", 1)[1]
+        if count.isdigit():
+            found.append((int(count), path))
+    return sorted(found)
+
+
+def _read_cached(cache_dir, key, count):
+    for stored, path in _cache_files(cache_dir, key):
+        if stored >= count:
+            with np.load(path) as data:
+                return data["values"], data["vectors"]
+    return None
+
+
+def _write_cached(cache_dir, key, values, vectors):
+    """Write atomically: a temporary file in the same folder, then a rename."""
+    folder = Path(cache_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=folder, prefix=".lb-eigenpairs-", suffix=".npz")
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            np.savez(stream, values=values, vectors=vectors)
+        os.replace(temporary, folder / f"lb-eigenpairs-{key}-{len(values)}.npz")
+    except BaseException:
+        os.unlink(temporary)
+        raise
+
+
+def _solve_eigenpairs(mesh, count):
+    """(values (count,), vectors (|V|, count)) as float64 numpy arrays, ascending."""
+    mass = mesh.vertex_areas.detach().cpu().numpy()
+    # Unreferenced vertices have no mass and no row: solve on the others, embed zeros.
+    used = np.flatnonzero(mass > 0)
+    L = to_scipy(cotan_laplacian(mesh))[used][:, used]
+    M = scipy.sparse.diags(mass[used])
+    # Shift slightly below 0 so the factorisation of L − σM is non-singular.
+    sigma = -1e-8 * float(L.diagonal().max() / mass.max())
+    # A fixed start vector makes the result reproducible (ARPACK starts at random).
+    start = np.random.default_rng(0).uniform(-1.0, 1.0, size=used.size)
+    values, used_vectors = scipy.sparse.linalg.eigsh(L, k=count, M=M, sigma=sigma, which="LM", v0=start)
+    # Eigenvectors are defined up to sign: make each one's largest entry positive.
+    largest = np.abs(used_vectors).argmax(0)
+    used_vectors *= np.sign(used_vectors[largest, np.arange(count)])
+    vectors = np.zeros((mesh.n_vertices, count))
+    vectors[used] = used_vectors
+    order = np.argsort(values)
+    return values[order], vectors[:, order]
+
+
+def laplace_beltrami_eigenpairs(mesh, k, *, cache_dir=None):
     """The k+1 smallest eigenpairs of L φ = λ A_V φ (the first is the constant).
+
+    Parameters
+    ----------
+    mesh : TriMesh
+    k : int
+        Non-constant eigenpairs wanted, 1 ≤ k ≤ |V| − 2.
+    cache_dir : str or Path, optional
+        Also keep the eigenpairs on disk in this folder (created if missing), keyed by a
+        hash of the vertices and faces (:func:`mesh_hash`): a later run on the same mesh
+        reads them instead of solving. Off by default; files are written whole or not at all.
 
     Returns
     -------
@@ -36,34 +113,25 @@ def laplace_beltrami_eigenpairs(mesh, k):
         raise ValueError(f"k must be between 1 and |V| - 2 = {mesh.n_vertices - 2}, got {k}")
     cached = _EIGEN_CACHE.get(mesh)
     if cached is None or cached[0].shape[0] < k + 1:
-        mass = mesh.vertex_areas.detach().cpu().numpy()
-        # Unreferenced vertices have no mass and no row: solve on the others, embed zeros.
-        used = np.flatnonzero(mass > 0)
-        L = to_scipy(cotan_laplacian(mesh))[used][:, used]
-        M = scipy.sparse.diags(mass[used])
-        # Shift slightly below 0 so the factorisation of L − σM is non-singular.
-        sigma = -1e-8 * float(L.diagonal().max() / mass.max())
-        # A fixed start vector makes the result reproducible (ARPACK starts at random).
-        start = np.random.default_rng(0).uniform(-1.0, 1.0, size=used.size)
-        values, used_vectors = scipy.sparse.linalg.eigsh(L, k=k + 1, M=M, sigma=sigma, which="LM", v0=start)
-        # Eigenvectors are defined up to sign: make each one's largest entry positive.
-        largest = np.abs(used_vectors).argmax(0)
-        used_vectors *= np.sign(used_vectors[largest, np.arange(k + 1)])
-        vectors = np.zeros((mesh.n_vertices, k + 1))
-        vectors[used] = used_vectors
-        order = np.argsort(values)
+        key = None if cache_dir is None else mesh_hash(mesh)
+        stored = None if key is None else _read_cached(cache_dir, key, k + 1)
+        if stored is None:
+            stored = _solve_eigenpairs(mesh, k + 1)
+            if key is not None:
+                _write_cached(cache_dir, key, *stored)
+        values, vectors = stored
         cached = (
-            torch.from_numpy(values[order]).to(mesh.device, mesh.dtype),
-            torch.from_numpy(vectors[:, order]).to(mesh.device, mesh.dtype),
+            torch.from_numpy(values).to(mesh.device, mesh.dtype),
+            torch.from_numpy(vectors).to(mesh.device, mesh.dtype),
         )
         _EIGEN_CACHE[mesh] = cached
     return cached[0][: k + 1], cached[1][:, : k + 1]
 
 
-def eigenfunction_gradients(mesh, k):
+def eigenfunction_gradients(mesh, k, *, cache_dir=None):
     """(|F|, 3, k): grad φ_1 … grad φ_k, the gradients of the first k non-constant eigenfunctions."""
-    _, vectors = laplace_beltrami_eigenpairs(mesh, k)
-    return (grad(mesh) @ vectors[:, 1:]).view(mesh.n_faces, 3, k)
+    _, vectors = laplace_beltrami_eigenpairs(mesh, k, cache_dir=cache_dir)
+    return gradient(mesh, vectors[:, 1:])
 
 
 def combine_eigenfunction_gradients(gradients, normals, alpha, beta):
@@ -71,7 +139,7 @@ def combine_eigenfunction_gradients(gradients, normals, alpha, beta):
     return gradients @ alpha + torch.linalg.cross(normals, gradients @ beta, dim=1)
 
 
-def lb_field(mesh, alpha, beta, *, normalized=True):
+def lb_field(mesh, alpha, beta, *, normalized=True, cache_dir=None):
     """Σ_k α_k grad φ_k + β_k J grad φ_k over the first K non-constant eigenfunctions.
 
     Parameters
@@ -79,6 +147,8 @@ def lb_field(mesh, alpha, beta, *, normalized=True):
     alpha, beta : (K,) tensors (differentiable)
     normalized : bool
         Divide by the area-weighted mean norm.
+    cache_dir : str or Path, optional
+        Disk cache of the eigenpairs (see :func:`laplace_beltrami_eigenpairs`).
 
     Returns
     -------
@@ -86,13 +156,16 @@ def lb_field(mesh, alpha, beta, *, normalized=True):
     """
     if alpha.shape != beta.shape or alpha.ndim != 1:
         raise ValueError(f"alpha and beta must be 1-D of one length, got {tuple(alpha.shape)} and {tuple(beta.shape)}")
-    gradients = eigenfunction_gradients(mesh, alpha.shape[0])
+    gradients = eigenfunction_gradients(mesh, alpha.shape[0], cache_dir=cache_dir)
     v = combine_eigenfunction_gradients(gradients, mesh.face_normals, alpha.to(mesh.dtype), beta.to(mesh.dtype))
     return normalize(mesh, v)[0] if normalized else v
 
 
-def random_lb_field(mesh, k=100, seed=0):
+def random_lb_field(mesh, k=100, seed=0, *, cache_dir=None):
     """The thesis's random test field v_LB (normalized), reproducible from ``seed``.
+
+    ``cache_dir``: keep the k + 1 eigenpairs on disk between runs (see
+    :func:`laplace_beltrami_eigenpairs`).
 
     Returns
     -------
@@ -101,4 +174,4 @@ def random_lb_field(mesh, k=100, seed=0):
     generator = np.random.default_rng(seed)
     alpha = torch.from_numpy(generator.uniform(-0.5, 0.5, size=k))
     beta = torch.from_numpy(generator.uniform(-0.5, 0.5, size=k))
-    return lb_field(mesh, alpha.to(mesh.device), beta.to(mesh.device))
+    return lb_field(mesh, alpha.to(mesh.device), beta.to(mesh.device), cache_dir=cache_dir)

@@ -1,0 +1,186 @@
+"""Every stage of the flowline job, from arrays to a picture, against mesh size (issue 12).
+
+Unit icospheres of |V| = 10242 … 2621442, v = normalized J grad(z + xy), t = 0.1 r_M, 30 samples,
+float64. Each size runs in fresh processes (``--repeats`` of them; medians), so every first
+call is a first call and the peak memory (max RSS) is that of the job alone. Stages, in order:
+
+validate (``TriMesh(V, F)``), field (gradient, rotation, normalization), pattern (the D_v
+pattern, ``CovariantDerivative(mesh)``), D_v (its values for the field), exponential (the
+first ``expm_multiply`` on this mesh), escape check; their sum is the whole job from arrays.
+Then a new field on the known mesh (``flowlines`` again, median of 3 calls), rendering (a PNG
+of a subsample of the flowlines) and saving (``Flowlines.save`` to .npz). scipy's
+``expm_multiply`` on the same D_v and grid runs alongside up to ``--scipy-max`` vertices.
+
+    python benchmarks/bench_scale.py                                   # all sizes, 3 repeats
+    python benchmarks/bench_scale.py --sizes 10242 40962 --repeats 1   # quick
+"""
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from datetime import date
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(REPO)]
+
+LEVELS = {10242: 5, 40962: 6, 163842: 7, 655362: 8, 2621442: 9}
+STAGES = ["validate", "field", "pattern", "D_v", "exponential", "escape check"]
+LATER = ["new field, known mesh", "rendering", "saving"]
+
+
+def _peak_gb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+
+
+def run_child(n_vertices, scipy_max, render, save):
+    """One process, one size: every stage's wall time and the peak RSS after it (a JSON line)."""
+    import torch
+
+    from torchflow import CovariantDerivative, TriMesh, fields, flowlines, meshes
+    from torchflow.expm import expm_multiply
+    from torchflow.flowlines import escaped_flowlines
+
+    generated = meshes.icosphere(LEVELS[n_vertices])
+    V, F = generated.vertices.clone(), generated.faces.clone()
+    del generated
+    seconds, peak = {}, {}
+
+    def stage(name, function):
+        start = time.perf_counter()
+        value = function()
+        seconds[name] = time.perf_counter() - start
+        peak[name] = _peak_gb()
+        return value
+
+    def field_of(mesh, f):
+        return fields.normalize(mesh, fields.rotate(mesh, fields.gradient(mesh, f)))[0]
+
+    mesh = stage("validate", lambda: TriMesh(V, F))
+    x, y, z = mesh.vertices.unbind(1)
+    v = stage("field", lambda: field_of(mesh, z + x * y))
+    t = 0.1 * mesh.characteristic_length
+    times = torch.linspace(0, t, 30, dtype=mesh.dtype)
+    build = stage("pattern", lambda: CovariantDerivative.of(mesh))
+    D = stage("D_v", lambda: build(v))
+    points, info = stage("exponential", lambda: expm_multiply(D, mesh.vertices, times, return_info=True))
+    stage("escape check", lambda: escaped_flowlines(mesh, v, points, times))
+    del points
+    other = field_of(mesh, z - 0.5 * x * y + 0.3 * y)
+    again = []
+    for _ in range(3):
+        start = time.perf_counter()
+        lines = flowlines(mesh, other, t, 30)
+        again.append(time.perf_counter() - start)
+    seconds[LATER[0]] = statistics.median(again)
+    peak[LATER[0]] = _peak_gb()
+    with tempfile.TemporaryDirectory() as folder:
+        if render:
+            from torchflow.viz import render as draw
+
+            stage("rendering", lambda: draw(mesh, lines, face_values=fields.norm(mesh, other), path=Path(folder) / "a.png"))
+        if save:
+            stage("saving", lambda: lines.save(Path(folder) / "a.npz"))
+    scipy_seconds = None
+    if n_vertices <= scipy_max:
+        import scipy.sparse
+        import scipy.sparse.linalg
+
+        matrix = scipy.sparse.csr_matrix(
+            (D.values().numpy(), D.col_indices().numpy(), D.crow_indices().numpy()), shape=D.shape
+        )
+        start = time.perf_counter()
+        scipy.sparse.linalg.expm_multiply(matrix, mesh.vertices.numpy(), start=0.0, stop=t, num=30, endpoint=True)
+        scipy_seconds = time.perf_counter() - start
+    print(json.dumps({
+        "n_vertices": n_vertices, "seconds": seconds, "peak_gb": peak, "scipy": scipy_seconds,
+        "products": info.matvecs, "steps": info.accepted_steps, "m_max": info.krylov_m_max,
+        "m_max_reason": info.krylov_m_max_reason, "products_again": lines.info.matvecs,
+    }))
+
+
+def _median_rows(runs):
+    first = runs[0]
+    row = {key: first[key] for key in ("n_vertices", "products", "steps", "m_max", "m_max_reason", "products_again")}
+    for key in ("seconds", "peak_gb"):
+        row[key] = {stage: statistics.median(run[key][stage] for run in runs) for stage in first[key]}
+    scipy_runs = [run["scipy"] for run in runs if run["scipy"] is not None]
+    row["scipy"] = statistics.median(scipy_runs) if scipy_runs else None
+    return row
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", type=int, nargs="+", default=sorted(LEVELS), choices=sorted(LEVELS))
+    parser.add_argument("--repeats", type=int, default=3, help="fresh processes per size (medians)")
+    parser.add_argument("--scipy-max", type=int, default=655362, help="largest |V| to run scipy on")
+    parser.add_argument("--no-render", action="store_true")
+    parser.add_argument("--no-save", action="store_true")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out")
+    parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        warnings.simplefilter("ignore")
+        run_child(args.child, args.scipy_max, not args.no_render, not args.no_save)
+        return None
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for size in args.sizes:
+        runs = []
+        for repeat in range(args.repeats):
+            command = [sys.executable, __file__, "--child", str(size), "--scipy-max", str(args.scipy_max)]
+            command += ["--no-render"] * args.no_render + ["--no-save"] * args.no_save
+            done = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ))
+            if done.returncode:
+                raise SystemExit(f"|V| = {size} failed:\n{done.stderr}")
+            runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+            print(f"|V| = {size}, run {repeat + 1}/{args.repeats} done", file=sys.stderr)
+        rows.append(_median_rows(runs))
+    import torch
+
+    from torchflow.viz.plots import plot_series
+
+    sizes = [row["n_vertices"] for row in rows]
+    stages = STAGES + [s for s in LATER if s in rows[0]["seconds"]]
+    series = {stage: [row["seconds"][stage] for row in rows] for stage in stages}
+    series["scipy expm_multiply"] = [row["scipy"] if row["scipy"] is not None else float("nan") for row in rows]
+    png = args.out / "bench_scale.png"
+    plot_series(sizes, series, png, ylabel="time (s)", title="flowline job by stage, J grad(z + xy), t = 0.1 r_M, n = 30",
+                figsize=(6.5, 4.5))
+    header = ["|V|"] + stages + ["whole job from arrays", "scipy expm_multiply", "scipy / whole job",
+                                 "scipy / new field", "products (first, again)", "basis", "peak RSS, whole job (GB)", "peak RSS, all stages (GB)"]
+    lines = [
+        f"{date.today()}, torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}, float64, "
+        f"median of {args.repeats} fresh processes; plot: {png.name}",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+    for row in rows:
+        s = row["seconds"]
+        whole = sum(s[stage] for stage in STAGES)
+        scipy_time = row["scipy"]
+        cells = [str(row["n_vertices"])] + [f"{s[stage]:.3f}" for stage in stages] + [f"{whole:.3f}"]
+        cells += [f"{scipy_time:.2f}" if scipy_time else "—",
+                  f"{scipy_time / whole:.1f}×" if scipy_time else "—",
+                  f"{scipy_time / s[LATER[0]]:.1f}×" if scipy_time else "—",
+                  f"{row['products']}, {row['products_again']}",
+                  f"m ≤ {row['m_max']}, {row['steps']} step(s)",
+                  f"{row['peak_gb']['escape check']:.2f}", f"{max(row['peak_gb'].values()):.2f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Basis size chosen: " + "; ".join(f"{row['n_vertices']}: {row['m_max_reason']}" for row in rows)]
+    table = "\n".join(lines)
+    (args.out / "bench_scale.md").write_text(table + "\n")
+    print(table)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
