@@ -10,8 +10,8 @@ drift off it, and on meshes with folded or very irregular triangles the flow can
 up (thesis Fig. 6.12). Two checks make that visible instead of silent:
 
 * always (cheap, on the device): a flowline cannot move further from its start than
-  s · max_f |v_f| along the surface, so a sample with |X_p(s) − X_p(0)| above
-  s · max|v| + ``escape_factor`` · ℓ_p (ℓ_p the mean edge length at p) has escaped;
+  s · max_f |v_f| along the surface, so a sample with a coordinate of X_p(s) − X_p(0)
+  above s · max|v| + ``escape_factor`` · ℓ_p (ℓ_p the mean edge length at p) has escaped;
 * on request, :meth:`Flowlines.distance_to_surface` (closest points through trimesh,
   on the CPU: about 40 µs a sample) and :meth:`Flowlines.off_surface`, which flags
   samples further than ``factor`` · ℓ_p from the mesh.
@@ -171,6 +171,8 @@ def flowlines(
     project=False,
     escape_factor=1.0,
     operator=None,
+    out=None,
+    sample_dtype=None,
     **options,
 ):
     """Flowlines of the face field ``v`` from every vertex, X(s) = exp(s D_v) X.
@@ -204,6 +206,13 @@ def flowlines(
     operator : CovariantDerivative, optional
         The D_v builder; default the one cached on the mesh
         (:meth:`CovariantDerivative.of`), so the pattern is computed once per mesh.
+    out : (n, |V|, 3) tensor, optional
+        Where to write the samples (reused across calls, e.g. at millions of vertices,
+        where the samples are the largest array: 1.9 GB for 30 samples of 2.6M vertices
+        in float64). Of the mesh's dtype or float32, contiguous, on the mesh's device.
+    sample_dtype : torch.dtype, optional
+        float32 samples of a float64 solve (half the memory; each sample rounded once).
+        Default: the mesh's dtype, or ``out``'s.
 
     Returns
     -------
@@ -211,9 +220,17 @@ def flowlines(
         ``.points`` has shape (n, |V|, 3).
     """
     sample_times = _sample_times(mesh, t, n, times)
+    if sample_dtype is not None and out is None:
+        if sample_dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"sample_dtype must be torch.float32 or torch.float64, got {sample_dtype}")
+        out = torch.empty((len(sample_times), mesh.n_vertices, 3), dtype=sample_dtype, device=mesh.device)
+    elif sample_dtype is not None and out.dtype != sample_dtype:
+        raise TypeError(f"out has dtype {out.dtype} but sample_dtype is {sample_dtype}; give one of them")
     build = CovariantDerivative.of(mesh) if operator is None else operator
     D = build(v, strict=strict)
-    points, info = expm_multiply(D, mesh.vertices, sample_times, method=method, tol=tol, return_info=True, **options)
+    points, info = expm_multiply(
+        D, mesh.vertices, sample_times, method=method, tol=tol, return_info=True, out=out, **options
+    )
     escaped = escaped_flowlines(mesh, v, points, sample_times, factor=escape_factor)
     distances = None
     if project:
@@ -224,19 +241,27 @@ def flowlines(
 def escaped_flowlines(mesh, v, points, times, *, factor=1.0):
     """(|V|,) bool: flowlines with a sample beyond the speed bound, with a warning.
 
-    Sample i of flowline p has escaped when it is not finite or when
-    |points[i, p] − X_p| > |times[i]| · max_f |v_f| + factor · ℓ_p, ℓ_p the mean length
-    of the edges at p: no path on the surface at speed ≤ max|v| gets that far.
+    Sample i of flowline p has escaped when it is not finite or when a coordinate of its
+    displacement exceeds the bound, max_c |points[i, p, c] − X_p,c| > |times[i]| · max_f |v_f|
+    + factor · ℓ_p, ℓ_p the mean length of the edges at p: no path on the surface at speed
+    ≤ max|v| gets that far. (The largest coordinate is at most the Euclidean distance, so a
+    flagged flowline has certainly escaped; escapes grow exponentially, so the √3 between the
+    two norms loses none in practice, and the test runs as one elementwise pass per sample.)
 
     Parameters
     ----------
     v : (|F|, 3) tensor; points : (n, |V|, 3) tensor; times : (n,) tensor
     """
     speed = torch.linalg.vector_norm(v.detach(), dim=1).max()
-    travelled = torch.linalg.vector_norm(points.detach() - mesh.vertices.detach(), dim=2)
-    allowed = times.detach().abs().unsqueeze(1) * speed + factor * mesh.local_edge_lengths
+    start = mesh.vertices.detach().reshape(-1)
+    farthest = torch.full_like(start, -math.inf)
+    displacement = torch.empty_like(start)
+    for sample, time in zip(points.detach(), times.detach().abs()):
+        torch.sub(sample.reshape(-1), start, out=displacement).abs_().sub_(time * speed)
+        # maximum propagates NaN, so non-finite samples count as escaped.
+        torch.maximum(farthest, displacement, out=farthest)
     # Written as not-within so that NaN samples count as escaped too.
-    escaped = (~(travelled <= allowed)).any(0)
+    escaped = ~(farthest.view(-1, 3).amax(1) <= factor * mesh.local_edge_lengths)
     count = int(escaped.sum())
     if count:
         first = torch.nonzero(escaped).flatten()[:5].tolist()

@@ -73,7 +73,7 @@ METHODS = {
 }
 
 
-def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_info=False, **options):
+def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_info=False, out=None, **options):
     r"""X(t_i) = exp(t_i A) B for a time or a grid of times.
 
     Parameters
@@ -118,13 +118,18 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         atol = rtol·max|B| for its local error control.
     return_info : bool
         Also return an :class:`ExpmInfo` with the work done and the error estimate.
+    out : tensor, optional
+        Where to write the result: a contiguous tensor of the result's shape on B's
+        device, of B's dtype or narrower (float32 samples of a float64 solve: the solve
+        runs in float64 and each sample is rounded once, as it is written). Returned
+        (viewed to the result's shape). Not with inputs that require grad.
     **options
-        Passed to the method: ``"krylov"``: ``m_max``, ``orth`` ("auto" | "full" |
-        "incomplete"), ``orth_window``, ``check_every``, and ``small`` ("auto" |
+        Passed to the method: ``"krylov"``: ``m_max``, ``max_memory``, ``orth`` ("auto" |
+        "full" | "incomplete"), ``orth_window``, ``check_every``, and ``small`` ("auto" |
         "krylov"): with "auto" (default) and no other option, a stored A with n ≤ 128 and
-        len(t)·n³ ≤ 2·10⁶, or n ≤ 1024, max|t|·‖A‖₁ ≥ n and len(t) ≤ 4, runs the ``"dense"`` method instead where its
-        rounding ε·max|t|·‖A‖₁ is below tol / 10 (faster there; ``info.method`` and
-        ``info.chosen`` say so); ``"taylor"``: ``max_degree``;
+        len(t)·n³ ≤ 2·10⁶, or n ≤ 1024, max|t|·‖A‖₁ ≥ n and len(t) ≤ 4, runs the
+        ``"dense"`` method instead where its rounding ε·max|t|·‖A‖₁ is below tol / 10
+        (faster there; ``info.method`` and ``info.chosen`` say so); ``"taylor"``: ``max_degree``;
         ``"ode"``: ``ode_method`` (default "dopri5"), ``rtol``, ``atol``, ``ode_options``;
         ``"dense"``: ``max_size``.
 
@@ -152,7 +157,7 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
     if adjoint not in ADJOINTS:
         raise ValueError(f"unknown adjoint {adjoint!r}; choose one of {ADJOINTS}")
-    problem = make_problem(A, B, t)
+    problem = make_problem(A, B, t, out)
     if adjoint == "chebyshev" and problem.operator.kind == "operator":
         raise ValueError(
             "adjoint='chebyshev' needs the entries of A (a sparse or dense tensor) to bound its field "
@@ -170,6 +175,8 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         if chosen is not None:
             solver = expm_multiply_dense
     if requires_grad(problem, t):
+        if out is not None:
+            raise ValueError("out= cannot be used when A, B or t require grad (the result would not be differentiable)")
         result, info = differentiable_solve(solver, problem, t, tolerance, options, adjoint)
     else:
         result, info = solver(problem, tolerance, **options)

@@ -39,6 +39,11 @@ class ExpmInfo:
         Why ``method`` differs from the one asked for: ``method="krylov"`` on a small or
         stiff stored A runs ``"dense"`` (see ``small`` of
         :func:`~torchflow.expm.expm_multiply`), e.g. ``"dense: n = 7 <= 128"``.
+    krylov_m_max : int or None
+        For ``"krylov"``: the largest basis a step could use.
+    krylov_m_max_reason : str or None
+        Why that size: the ``m_max`` default or option, n (the whole space), or the
+        memory budget (``max_memory``), with the figures.
     adjoint : str or None
         Set by the backward of a differentiable call: ``"chebyshev (degree d)"`` or
         ``"solver"`` (see ``adjoint`` of :func:`~torchflow.expm.expm_multiply`).
@@ -55,4 +60,6 @@ class ExpmInfo:
     orthogonalization: Optional[str] = None
     exhausted: bool = False
     chosen: Optional[str] = None
+    krylov_m_max: Optional[int] = None
+    krylov_m_max_reason: Optional[str] = None
     adjoint: Optional[str] = None
