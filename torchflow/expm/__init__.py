@@ -111,10 +111,11 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         is ‖B_c‖; it is sampled at the steps and outputs). Default 1e-8 for float64 and
         complex128, 1e-5 for float32 and complex64 (reached on the complex cases of
         tests/test_expm_complex.py: complex128 ≤ 2.3e-9 and complex64 ≤ 2.5e-6 in the
-        largest entry, every method; a skew-Hermitian A keeps ‖X(t)‖ to 1e-13 and 3.7e-7). The bound is exact for ``"krylov"`` and ``"taylor"`` up to the
-        growth factor max ‖exp(sA)‖ that propagates earlier errors (≤ 1 for contractive
-        or skew A; larger for strongly non-normal A with a hump, where the error may
-        exceed tol by that factor). ``"ode"`` maps tol to rtol = tol/100 and
+        largest entry, every method; a skew-Hermitian A keeps ‖X(t)‖ to 1e-13 and 3.7e-7).
+        The bound is exact for ``"krylov"`` and ``"taylor"`` up to the growth factor
+        max ‖exp(sA)‖ that propagates earlier errors (≤ 1 for contractive or skew A;
+        larger for strongly non-normal A with a hump, where the error may exceed tol by
+        that factor). ``"ode"`` maps tol to rtol = tol/100 and
         atol = rtol·max|B| for its local error control.
     return_info : bool
         Also return an :class:`ExpmInfo` with the work done and the error estimate.
