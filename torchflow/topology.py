@@ -59,6 +59,9 @@ class EdgeTopology:
     edge_start : (E,) long
         Position in ``halfedges_by_edge`` of each edge's first half-edge; its half-edges occupy
         ``edge_start[e] : edge_start[e] + edge_face_count[e]``.
+    halfedge_twin : (F, 3) long
+        The other half-edge ``3 * g + b`` of the same edge where the edge has exactly two
+        faces; -1 on boundary and non-manifold edges.
     """
 
     edges: torch.Tensor
@@ -67,6 +70,7 @@ class EdgeTopology:
     halfedge_forward: torch.Tensor
     halfedges_by_edge: torch.Tensor
     edge_start: torch.Tensor
+    halfedge_twin: torch.Tensor
 
     @property
     def n_edges(self) -> int:
@@ -125,13 +129,20 @@ def edge_topology(faces) -> EdgeTopology:
     edge_start = is_first.nonzero().flatten()
     edge_of_sorted = torch.cumsum(is_first, 0) - 1
     edge_keys = keys.index_select(0, edge_start)
+    counts = torch.diff(edge_start, append=edge_start.new_tensor([keys.numel()]))
+    # The two half-edges of a two-face edge are neighbours in the sorted order.
+    twin_sorted = torch.where(is_first, halfedges_by_edge.roll(-1), halfedges_by_edge.roll(1))
+    twin_sorted = torch.where(counts.index_select(0, edge_of_sorted) == 2, twin_sorted, -1)
+    scattered = torch.empty((2, keys.numel()), dtype=torch.long, device=faces.device)
+    scattered.index_copy_(1, halfedges_by_edge, torch.stack([edge_of_sorted, twin_sorted]))
     return EdgeTopology(
         edges=torch.stack([edge_keys // stride, edge_keys % stride], dim=1),
-        face_edges=torch.empty_like(edge_of_sorted).index_copy_(0, halfedges_by_edge, edge_of_sorted).reshape(-1, 3),
-        edge_face_count=torch.diff(edge_start, append=edge_start.new_tensor([keys.numel()])),
+        face_edges=scattered[0].reshape(-1, 3),
+        edge_face_count=counts,
         halfedge_forward=(tails < heads).reshape(-1, 3),
         halfedges_by_edge=halfedges_by_edge,
         edge_start=edge_start,
+        halfedge_twin=scattered[1].reshape(-1, 3),
     )
 
 
@@ -402,27 +413,40 @@ def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology
 
     Corner 3f + a sits at ``faces[f, a]`` and its outgoing half-edge is 3f + a. The rotation moves a
     corner across its outgoing half-edge v -> w to the twin w -> v, whose head is the next corner
-    at v; a boundary half-edge has no twin, and the corner maps to itself (the end of an open fan).
-    Each orbit is one fan: an open chain (counted at its end) or a closed cycle (counted at its
-    smallest corner, found by pointer doubling in log2(largest valence) gathers).
+    at v; a boundary half-edge has no twin and ends the orbit (an open fan). One walk per vertex,
+    from a corner that begins an open fan where there is one, covers all the vertex's corners
+    exactly when the vertex has one fan; the few vertices where it does not (pinch vertices) are
+    counted on the faces around them by :func:`_corner_graph_fan_count`.
     """
-    # index_select rather than x[index]: several times faster for large 1-D gathers on the CPU.
-    corner = torch.arange(3 * faces.shape[0], device=faces.device)
-    edge = topo.face_edges.reshape(-1)
-    start = topo.edge_start.index_select(0, edge)
-    first = topo.halfedges_by_edge.index_select(0, start)
-    second = topo.halfedges_by_edge.index_select(0, (start + 1).clamp_max(corner.numel() - 1))
-    twin = torch.where(first == corner, second, first)
-    is_manifold = topo.edge_face_count.index_select(0, edge) == 2
-    successor = torch.where(is_manifold, twin - twin % 3 + (twin % 3 + 1) % 3, corner)
-    valence = torch.bincount(faces.reshape(-1), minlength=n_vertices)
-    smallest, reach = corner, successor
-    for _ in range(max(1, int(valence.max()) - 1).bit_length()):
-        smallest = torch.minimum(smallest, smallest.index_select(0, reach))
-        reach = reach.index_select(0, reach)
-    is_end = ~is_manifold
-    counted = is_end | (~is_end.index_select(0, reach) & (smallest == corner))
-    return torch.bincount(faces.reshape(-1)[counted], minlength=n_vertices)
+    twin = topo.halfedge_twin.reshape(-1)
+    corner = torch.arange(twin.numel(), device=faces.device)
+    has_twin = twin >= 0
+    successor = torch.where(has_twin, twin - twin % 3 + (twin % 3 + 1) % 3, -1)
+    # Corner a's incoming half-edge is (a + 2) % 3 of its face: no twin there begins an open fan.
+    begins = ~has_twin.view(-1, 3).roll(1, dims=1).reshape(-1)
+    vertex = faces.reshape(-1)
+    valence = torch.bincount(vertex, minlength=n_vertices)
+    preference = torch.where(begins, corner, corner + corner.numel())
+    start = torch.full((n_vertices,), 2 * corner.numel(), device=faces.device).scatter_reduce(
+        0, vertex, preference, reduce="amin"
+    )
+    walking = (valence > 0).nonzero().flatten()
+    first = start.index_select(0, walking) % corner.numel()
+    length = torch.ones_like(walking)
+    current = successor.index_select(0, first)
+    covered = torch.zeros_like(valence)
+    while walking.numel():
+        moving = (current >= 0) & (current != first)
+        covered.index_copy_(0, walking[~moving], length[~moving])
+        walking, first, length = walking[moving], first[moving], length[moving] + 1
+        current = successor.index_select(0, current[moving])
+    fans = (valence > 0).long()
+    pinched = ((covered != valence) & (valence > 0)).nonzero().flatten()
+    if pinched.numel():
+        around = torch.isin(faces, pinched).any(dim=1)
+        exact = _corner_graph_fan_count(faces[around], n_vertices, edge_topology(faces[around]))
+        fans.index_copy_(0, pinched, exact.index_select(0, pinched))
+    return fans
 
 
 def _corner_graph_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology) -> torch.Tensor:

@@ -193,11 +193,16 @@ def _one_ring_pattern(mesh):
     up, down = gather_rows(upper_slot, topo.face_edges), gather_rows(lower_slot, topo.face_edges)
     along = torch.where(topo.halfedge_forward, up, down)      # slot of (faces[f, a], faces[f, a+1])
     against = torch.where(topo.halfedge_forward, down, up)    # slot of (faces[f, a+1], faces[f, a])
-    corner, following = torch.arange(3, device=device), torch.tensor([1, 2, 0], device=device)
-    slots = torch.empty((faces.shape[0], 3, 3), dtype=torch.long, device=device)
-    slots[:, corner, corner] = gather_rows(diagonal_slot, faces)
-    slots[:, corner, following] = along
-    slots[:, following, corner] = against
+    diagonal = gather_rows(diagonal_slot, faces)
+    # Pair (a, b) at 3a + b: (a, a) diagonal, (a, a+1) along half-edge a, (a+1, a) against it.
+    slots = torch.stack(
+        [
+            diagonal[:, 0], along[:, 0], against[:, 2],
+            against[:, 0], diagonal[:, 1], along[:, 1],
+            along[:, 2], against[:, 1], diagonal[:, 2],
+        ],
+        dim=1,
+    )
     return crow, col, slots.reshape(-1)
 
 
