@@ -245,6 +245,10 @@ class Tracer:
             self.corners = vertices[faces]
             self.gradients = hat_gradients(vertices, faces)
             self.gradient_norms = torch.linalg.vector_norm(self.gradients, dim=2)
+            # Edge opposite corner a, directed from corner a+1 to corner a+2: (|F|, 3, 3) and (|F|, 3).
+            edges = self.corners[:, [2, 0, 1]] - self.corners[:, [1, 2, 0]]
+            self.edge_lengths = torch.linalg.vector_norm(edges, dim=2)
+            self.edge_directions = edges / self.edge_lengths[..., None]
             self._build_neighbours()
             self._build_vertex_fans()
 
@@ -394,6 +398,7 @@ class _Walk:
         parallel = self.cosines.abs() < _SNAP_EPS * torch.finfo(rates.dtype).eps
         self.rates = torch.where(parallel, 0, rates)
         self.cosines = torch.where(parallel, 0, self.cosines)
+        self.slide_speed = self._slide_speeds(velocity)
 
         n_seeds = face.shape[0]
         self.face, self.bary = face.clone(), bary.clone()
@@ -402,7 +407,39 @@ class _Walk:
         self.steps = torch.zeros(n_seeds, dtype=torch.long, device=v.device)
         self.counts = torch.zeros(n_seeds, dtype=torch.long, device=v.device)
         self.code = torch.full((n_seeds,), _RUNNING, dtype=torch.long, device=v.device)
+        # Barycentric rates and speed of the segment each running seed moves on next.
+        self.motion_rates = torch.zeros(n_seeds, 3, dtype=v.dtype, device=v.device)
+        self.motion_speed = zeros.clone()
         self.records = []
+
+    def _slide_speeds(self, velocity):
+        """(|F|, 3) Filippov speed along the edge opposite corner a (signed, + from corner a+1 to
+        a+2); 0 where the fields of the two faces do not both push onto the edge.
+
+        With p_f, p_g > 0 the speeds at which v_f and v_g push onto the edge (normal to it, each in
+        its own face) and t_f, t_g their components along it, the convex combination parallel to
+        the edge is (p_g v_f + p_f v_g) / (p_f + p_g), of speed (p_g t_f + p_f t_g) / (p_f + p_g).
+        """
+        tracer = self.tracer
+        across, entry = tracer.neighbour_face, tracer.neighbour_corner
+        push = -self.rates / tracer.gradient_norms
+        push_across = push[across.clamp_min(0), entry]
+        along = torch.einsum("fac,fc->fa", tracer.edge_directions, velocity)
+        along_across = torch.einsum("fac,fac->fa", tracer.edge_directions, velocity[across.clamp_min(0)])
+        slides = (across >= 0) & (push > 0) & (push_across > 0)
+        total = torch.where(slides, push + push_across, 1)
+        speed = (push_across * along + push * along_across) / total
+        # A sliding speed within rounding of 0 is a resting point on the edge (a sink).
+        scale = torch.maximum(self.speed[:, None], self.speed[across.clamp_min(0)])
+        resting = speed.abs() <= _SNAP_EPS * torch.finfo(speed.dtype).eps * scale
+        return torch.where(slides & ~resting, speed, 0)
+
+    def _slide_rates(self, face, corner, speed):
+        """(n, 3) barycentric rates of a motion at ``speed`` along the edge of ``face`` opposite
+        ``corner`` (+ from corner+1 to corner+2)."""
+        per_length = speed / self.tracer.edge_lengths[face, corner]
+        slot = (torch.arange(3, device=face.device) - corner[:, None]) % 3
+        return torch.where(slot == 1, -per_length[:, None], torch.where(slot == 2, per_length[:, None], 0))
 
     def run(self) -> TraceResult:
         everyone = torch.arange(self.face.shape[0], device=self.face.device)
@@ -425,13 +462,14 @@ class _Walk:
         self.code[index] = torch.where(mask, _CODE[reason], self.code[index])
 
     def _resolve(self, index):
-        """Put the seeds in ``index`` in the face they move into next, or stop them."""
-        faces, rates = self.faces, self.rates
+        """Put the seeds in ``index`` on the segment they move along next (a face's field, or
+        sliding along an edge), or stop them."""
+        faces, rates, slide_speed = self.faces, self.rates, self.slide_speed
         face, bary = self.face[index], self.bary[index]
         on_zero = bary == 0
         n_zero = on_zero.sum(1)
 
-        # On a vertex: the face around it whose wedge contains its own field.
+        # On a vertex: the face around it whose wedge contains its own field ...
         vertex = faces[face].gather(1, bary.argmax(1, keepdim=True)).squeeze(1)
         fan = self.tracer.vertex_corners[vertex]
         in_fan = fan >= 0
@@ -444,12 +482,24 @@ class _Walk:
         centrality = torch.where(enters, torch.minimum(next_cosine, previous_cosine), -math.inf)
         best = centrality.argmax(1, keepdim=True)
         on_vertex = n_zero == 2
-        vertex_continues = on_vertex & enters.any(1)
-        vertex_stuck = on_vertex & ~vertex_continues
+        vertex_enters = on_vertex & enters.any(1)
         vertex_face = fan_face.gather(1, best).squeeze(1)
         vertex_bary = _unit_barycentric(fan_corner.gather(1, best).squeeze(1), bary.dtype)
+        # ... else the edge at it whose sliding velocity leaves it fastest. Of a fan corner's two
+        # edges, the one opposite corner+2 starts at the vertex, the one opposite corner+1 ends there.
+        edge_corners = torch.stack([(fan_corner + 2) % 3, (fan_corner + 1) % 3], dim=2)
+        edge_speeds = slide_speed[fan_face[..., None], edge_corners]
+        outward = torch.where(in_fan[..., None], edge_speeds * edge_speeds.new_tensor([1.0, -1.0]), 0)
+        outward = outward.flatten(1)
+        best_edge = outward.argmax(1, keepdim=True)
+        vertex_slides = on_vertex & ~vertex_enters & (outward.gather(1, best_edge).squeeze(1) > 0)
+        vertex_stuck = on_vertex & ~vertex_enters & ~vertex_slides
+        slide_face = fan_face.gather(1, best_edge // 2).squeeze(1)
+        slide_vertex_corner = fan_corner.gather(1, best_edge // 2).squeeze(1)
+        slide_edge = edge_corners.flatten(1).gather(1, best_edge).squeeze(1)
 
-        # On an edge with the field pointing out of the face: cross it now, no segment.
+        # On an edge with the field pointing out of the face: cross it now, no segment, unless the
+        # neighbour's field pushes back, when the path slides along the edge.
         edge_corner = on_zero.to(torch.int8).argmax(1)
         leaves_face = (n_zero == 1) & (rates[face, edge_corner] < 0)
         across = self.tracer.neighbour_face[face, edge_corner]
@@ -457,28 +507,46 @@ class _Walk:
         across = across.clamp_min(0)
         entry_corner = self.tracer.neighbour_corner[face, edge_corner]
         pushed_back = leaves_face & ~hits_boundary & (rates[across, entry_corner] < 0)
+        edge_slides = pushed_back & (slide_speed[face, edge_corner] != 0)
         crosses = leaves_face & ~hits_boundary & ~pushed_back
         same_vertex = faces[face][:, :, None] == faces[across][:, None, :]
         across_bary = (bary[:, :, None] * same_vertex).sum(1)
 
-        face = torch.where(vertex_continues, vertex_face, torch.where(crosses, across, face))
-        bary = torch.where(vertex_continues[:, None], vertex_bary, torch.where(crosses[:, None], across_bary, bary))
+        face = torch.where(
+            vertex_enters, vertex_face, torch.where(vertex_slides, slide_face, torch.where(crosses, across, face))
+        )
+        bary = torch.where(
+            vertex_enters[:, None], vertex_bary,
+            torch.where(
+                vertex_slides[:, None], _unit_barycentric(slide_vertex_corner, bary.dtype),
+                torch.where(crosses[:, None], across_bary, bary),
+            ),
+        )
         self.face[index], self.bary[index] = face, bary
+        slides = vertex_slides | edge_slides
+        slide_along = torch.where(vertex_slides, slide_edge, edge_corner)
+        motion = torch.where(
+            slides[:, None],
+            self._slide_rates(face, slide_along, slide_speed[face, slide_along]),
+            rates[face],
+        )
+        self.motion_rates[index] = motion
+        self.motion_speed[index] = torch.where(slides, slide_speed[face, slide_along].abs(), self.speed[face])
 
         still_field = ~((self.speed[fan_face] > 0) & in_fan).any(1)
         boundary = hits_boundary | (vertex_stuck & self.tracer.boundary_vertex[vertex] & ~still_field)
-        no_exit = ~(rates[face] < 0).any(1)
-        sink = pushed_back | (vertex_stuck & ~boundary) | no_exit
+        no_exit = ~(motion < 0).any(1)
+        sink = (pushed_back & ~edge_slides) | (vertex_stuck & ~boundary) | no_exit
         self._stop(index, (self.code[index] == _RUNNING) & boundary, StopReason.BOUNDARY)
         self._stop(index, (self.code[index] == _RUNNING) & sink, StopReason.SINK)
 
     def _move(self, index):
         """One straight segment for each seed in ``index``: to the face's exit edge or a limit."""
         face, bary = self.face[index], self.bary[index]
-        rates = self.rates[face]
+        rates = self.motion_rates[index]
         exit_times = torch.where(rates < 0, bary / -torch.where(rates < 0, rates, -1), math.inf)
         exit_time, exit_corner = exit_times.min(1)
-        speed = self.speed[face]
+        speed = self.motion_speed[index]
         length, time = self.length[index], self.time[index]
         length_left = (self.max_length - length) / speed
         time_left = self.max_time - time
