@@ -1,11 +1,13 @@
 """The face-walking tracer: exact answers on flat and cylindrical meshes, degenerate cases, input errors."""
 import math
 
+import numpy as np
 import pytest
 import torch
+import trimesh
 
 from helpers import bumpy_sphere, random_tangent_field
-from torchflow import TriMesh, meshes, operators
+from torchflow import TriMesh, fields, meshes, operators
 from torchflow import StopReason, Tracer, trace
 
 SECTIONS = 32
@@ -148,9 +150,10 @@ def two_triangles():
     return TriMesh(vertices, torch.tensor([[0, 1, 2], [0, 2, 3]]))
 
 
-def test_fields_pointing_into_an_edge_from_both_sides_stop_as_a_sink():
+def test_fields_pushing_straight_onto_an_edge_from_both_sides_rest_there_as_a_sink():
     mesh = two_triangles()
-    # Face 0 lies below the diagonal y = x, face 1 above it; both fields point at the diagonal.
+    # Face 0 lies below the diagonal y = x, face 1 above it; both fields point at the diagonal,
+    # with no component along it: the Filippov (sliding) velocity is 0, a resting point.
     v = torch.tensor([[-1.0, 1.0, 0.0], [1.0, -1.0, 0.0]], dtype=torch.float64)
     inside = trace(mesh, v, (torch.tensor([0]), torch.tensor([[0.2, 0.5, 0.3]], dtype=torch.float64)))
     # From (0.8, 0.3) along (-1, 1) to the diagonal.
@@ -183,6 +186,127 @@ def test_boundary_edge_seed_pointing_out_stops_at_once(grid):
     seed = (torch.tensor([0]), torch.tensor([[0.5, 0.5, 0.0]], dtype=torch.float64))  # on y = -1/2
     result = trace(grid, constant_field(grid, [0.0, -1.0, 0.0]), seed)
     assert result.stop_reasons == ["boundary"] and int(result.counts[0]) == 1
+
+
+# ------------------------------------------------------------------ sliding (Filippov)
+def fields_pushing_onto_x_zero(mesh, right, left):
+    """Field ``right`` on the faces with x > 0, ``left`` on those with x < 0."""
+    on_right = mesh.face_centroids[:, :1] > 0
+    return torch.where(on_right, mesh.vertices.new_tensor(right), mesh.vertices.new_tensor(left))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_path_pushed_onto_a_line_of_edges_slides_along_it_to_its_end(dtype):
+    # Both sides push onto the grid line x = 0, at normal speeds 1 (right) and 3 (left). The
+    # Filippov velocity (3/4 v_right + 1/4 v_left) is (0, 0.25): up the line, through its vertices,
+    # to the boundary vertex (0, 1/2).
+    grid = meshes.grid(8, 8, size=(1.0, 1.0), dtype=dtype)
+    v = fields_pushing_onto_x_zero(grid, [-1.0, 0.5, 0.0], [3.0, -0.5, 0.0])
+    atol = 1e-14 if dtype == torch.float64 else 1e-6
+    result = trace(grid, v, point_seed(grid, [0.3, -0.42, 0.0]))
+    path = result.polylines()[0]
+    # From (0.3, -0.42) along (-1, 0.5) to the edge at (0, -0.27) in time 0.3, then 0.77 up at
+    # speed 0.25, one segment per edge (the first from mid-edge to the vertex (0, -1/4)).
+    on_line = path[:, 0].abs() <= atol
+    arrival = int(on_line.to(torch.int8).argmax())
+    assert result.stop_reasons == ["boundary"] and bool(on_line[arrival:].all())
+    torch.testing.assert_close(path[arrival], torch.tensor([0.0, -0.27, 0.0], dtype=dtype), rtol=0, atol=atol)
+    assert bool((path[arrival:, 1].diff() > 0).all()) and path.shape[0] == arrival + 1 + 7
+    torch.testing.assert_close(path[-1], torch.tensor([0.0, 0.5, 0.0], dtype=dtype), rtol=0, atol=atol)
+    torch.testing.assert_close(float(result.lengths[0]), math.hypot(0.3, 0.15) + 0.77, rtol=0, atol=atol)
+    torch.testing.assert_close(float(result.end_times[0]), 0.3 + 0.77 / 0.25, rtol=0, atol=10 * atol)
+    at = result.at_times([1.3])[0, 0]
+    torch.testing.assert_close(at, torch.tensor([0.0, -0.27 + 0.25, 0.0], dtype=dtype), rtol=0, atol=10 * atol)
+
+
+def test_vertex_and_edge_seeds_on_the_line_slide_and_stop_at_the_limits():
+    grid = meshes.grid(8, 8, size=(1.0, 1.0))
+    v = fields_pushing_onto_x_zero(grid, [-1.0, 0.5, 0.0], [3.0, -0.5, 0.0])
+    vertex = 2 * 9 + 4  # (0, -1/4)
+    by_time = trace(grid, v, torch.tensor([vertex]), max_time=2.0)
+    assert by_time.stop_reasons == ["time"]
+    torch.testing.assert_close(by_time.polylines()[0][-1], torch.tensor([0.0, 0.25, 0.0], dtype=torch.float64), rtol=0, atol=1e-14)
+    torch.testing.assert_close(by_time.lengths[0], torch.tensor(0.5, dtype=torch.float64), rtol=0, atol=1e-14)
+    # A seed on a vertical edge of the line, given in either neighbouring face.
+    edge = (grid.vertices[grid.faces][:, :, 0] == 0).sum(1) == 2
+    for face in edge.nonzero().flatten()[:2].tolist():
+        bary = (grid.vertices[grid.faces[face], 0] == 0).to(torch.float64) * 0.5
+        result = trace(grid, v, (torch.tensor([face]), bary[None]), max_length=0.1)
+        start = result.points[0, 0]
+        assert result.stop_reasons == ["length"]
+        torch.testing.assert_close(result.polylines()[0][-1], start + torch.tensor([0.0, 0.1, 0.0], dtype=torch.float64), rtol=0, atol=1e-14)
+
+
+def test_saddle_vertex_leaves_along_its_unstable_edges():
+    # v = (x, -y) sampled at the centroids: both sides push onto the x axis, which carries the
+    # flow away from the saddle at the origin; no face's field leaves the origin into its wedge,
+    # so a path there slides out along the axis, as do paths that reach the axis from off it.
+    grid = meshes.grid(8, 8, size=(1.0, 1.0))
+    centroids = grid.face_centroids
+    v = torch.stack([centroids[:, 0], -centroids[:, 1], torch.zeros_like(centroids[:, 0])], 1)
+    origin = 4 * 9 + 4
+    off_axis = [point_seed(grid, point) for point in ([0.2, 0.02, 0.0], [-0.3, -0.01, 0.0])]
+    seeds = (torch.cat([face for face, _ in off_axis]), torch.cat([bary for _, bary in off_axis]))
+    vertex_result = trace(grid, v, torch.tensor([origin]))
+    end = vertex_result.polylines()[0][-1]
+    assert vertex_result.stop_reasons == ["boundary"] and int(vertex_result.counts[0]) == 1 + 4
+    assert float(vertex_result.points[0, :, 1].abs().max()) == 0.0
+    torch.testing.assert_close(end.abs(), torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64), rtol=0, atol=1e-15)
+    result = trace(grid, v, seeds)
+    ends = result.points[torch.arange(2), result.counts - 1]
+    assert result.stop_reasons == ["boundary"] * 2
+    torch.testing.assert_close(ends, torch.tensor([[0.5, 0.0, 0.0], [-0.5, 0.0, 0.0]], dtype=torch.float64), rtol=0, atol=1e-14)
+
+
+def regular_torus(major_sections, minor_sections):
+    """Quad-grid torus about the z axis (R = 1, r = 0.4): its rings of constant minor angle are edges."""
+    torus = trimesh.creation.torus(
+        major_radius=1.0, minor_radius=0.4, major_sections=major_sections, minor_sections=minor_sections
+    )
+    return TriMesh(torus.vertices, torus.faces)
+
+
+def test_rotation_field_on_a_regular_torus_runs_every_vertex_seed_along_its_circle():
+    torus = regular_torus(80, 30)
+    axis = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    v = fields.project(torus, torch.linalg.cross(axis.expand(torus.n_faces, 3), torus.face_centroids, dim=1))
+    seeds = torch.from_numpy(np.random.default_rng(0).choice(torus.n_vertices, 40, replace=False))
+    result = trace(torus, v, seeds, max_length=2.0)
+    assert result.stop_reasons == ["length"] * 40
+    start = torus.vertices[seeds]
+    points = result.points
+    off_circle = torch.hypot(
+        torch.linalg.vector_norm(points[..., :2], dim=2) - torch.linalg.vector_norm(start[:, None, :2], dim=2),
+        points[..., 2] - start[:, None, 2],
+    )
+    assert float(off_circle.max()) < 0.3 * float(torus.edge_lengths.mean())
+
+
+def irregular_sphere(subdivisions, *, seed=0, jitter=0.12):
+    """An icosphere with its vertices moved by ``jitter`` mean spacings along the sphere."""
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    rng = np.random.default_rng(seed)
+    spacing = math.sqrt(4 * math.pi / len(sphere.vertices))
+    vertices = sphere.vertices + jitter * spacing * rng.normal(size=sphere.vertices.shape)
+    return TriMesh(vertices / np.linalg.norm(vertices, axis=1, keepdims=True), sphere.faces)
+
+
+def test_gradient_flow_ends_at_the_single_minimum_from_every_vertex():
+    sphere = irregular_sphere(3)
+    height = sphere.vertices[:, 2]
+    lowest = int(height.argmin())
+    neighbours_above = torch.full_like(height, math.inf)
+    for a, b in ((0, 1), (1, 2), (2, 0), (1, 0), (2, 1), (0, 2)):
+        neighbours_above.scatter_reduce_(0, sphere.faces[:, a], height[sphere.faces[:, b]], "amin")
+    assert (height < neighbours_above).nonzero().flatten().tolist() == [lowest]  # one minimum
+    v = -(operators.grad(sphere) @ height).view(-1, 3)
+    result = trace(sphere, v, torch.arange(sphere.n_vertices), max_steps=2000)
+    ends = result.points[torch.arange(sphere.n_vertices), result.counts - 1]
+    assert result.stop_reasons == ["sink"] * sphere.n_vertices
+    torch.testing.assert_close(ends, sphere.vertices[lowest].expand_as(ends), rtol=0, atol=1e-14)
+    # Descent: the height falls along every path, in faces and sliding along edges.
+    heights = torch.einsum("ska,ska->sk", result.barycentric, height[sphere.faces[result.faces]])
+    assert float(heights.diff(dim=1).max()) <= 1e-15
 
 
 # ------------------------------------------------------------------ cylinder
