@@ -191,6 +191,23 @@ def test_torus_area_converges_at_second_order():
     assert_error_quarters(errors)
 
 
+@pytest.mark.parametrize("staggered", [True, False])
+def test_torus_is_closed_and_outward_staggered_or_not(staggered):
+    mesh = meshes.torus(1.0, 0.4, major_sections=20, minor_sections=9, staggered=staggered)
+    assert mesh.is_closed and mesh.euler_characteristic == 0 and mesh.n_faces == 2 * 20 * 9
+    assert signed_volume(mesh) > 0
+
+
+def test_unstaggered_torus_has_its_circles_about_the_axis_as_edges():
+    mesh = meshes.torus(1.0, 0.4, major_sections=20, minor_sections=9, staggered=False)
+    ends = mesh.vertices[mesh.edges]
+    same_circle = ((ends[:, 0, 2] - ends[:, 1, 2]).abs() < 1e-12) & (
+        (ends[:, 0, :2].norm(dim=1) - ends[:, 1, :2].norm(dim=1)).abs() < 1e-12
+    )
+    # Each of the 9 circles has 20 edges.
+    assert int(same_circle.sum()) == 9 * 20
+
+
 def test_torus_rejects_a_self_intersecting_tube():
     with pytest.raises(ValueError):
         meshes.torus(0.5, 0.6)

@@ -258,16 +258,9 @@ def test_saddle_vertex_leaves_along_its_unstable_edges():
     torch.testing.assert_close(ends, torch.tensor([[0.5, 0.0, 0.0], [-0.5, 0.0, 0.0]], dtype=torch.float64), rtol=0, atol=1e-14)
 
 
-def regular_torus(major_sections, minor_sections):
-    """Quad-grid torus about the z axis (R = 1, r = 0.4): its rings of constant minor angle are edges."""
-    torus = trimesh.creation.torus(
-        major_radius=1.0, minor_radius=0.4, major_sections=major_sections, minor_sections=minor_sections
-    )
-    return TriMesh(torus.vertices, torus.faces)
-
-
 def test_rotation_field_on_a_regular_torus_runs_every_vertex_seed_along_its_circle():
-    torus = regular_torus(80, 30)
+    # The unstaggered torus has the circles of the rotation as edges, the field pushing onto them.
+    torus = meshes.torus(1.0, 0.4, major_sections=80, minor_sections=30, staggered=False)
     axis = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
     v = fields.project(torus, torch.linalg.cross(axis.expand(torus.n_faces, 3), torus.face_centroids, dim=1))
     seeds = torch.from_numpy(np.random.default_rng(0).choice(torus.n_vertices, 40, replace=False))

@@ -284,6 +284,7 @@ def torus(
     *,
     major_sections: int = 48,
     minor_sections: int = 24,
+    staggered: bool = True,
     dtype: torch.dtype = torch.float64,
     device: DeviceLike = None,
 ) -> TriMesh:
@@ -291,7 +292,7 @@ def torus(
 
     Vertex ``(k, i)`` sits at major angle ``u = 2 pi k / major_sections`` and
     minor angle ``v = 2 pi (i + s_k) / minor_sections`` (``s_k`` is 1/2 on odd
-    rings, for near-equilateral triangles), at
+    rings when ``staggered``, for near-equilateral triangles, else 0), at
     ``((R + r cos v) cos u, (R + r cos v) sin u, r sin v)``.
 
     Parameters
@@ -304,6 +305,10 @@ def torus(
         Rings around the z axis, ``>= 3``.
     minor_sections : int, default 24
         Vertices around each ring, ``>= 3``.
+    staggered : bool, default True
+        Shift every other ring by half a step. ``False`` gives the regular grid of
+        quads split along a diagonal, whose circles of constant ``v`` (about the z
+        axis) are chains of edges.
     dtype : torch.dtype, default torch.float64
         Floating dtype of the vertices.
     device : str or torch.device, optional
@@ -321,6 +326,8 @@ def torus(
         raise ValueError("need 0 < minor_radius < major_radius for a ring torus")
     sizes = torch.full((major_sections,), minor_sections, dtype=torch.long, device=device)
     phases = _alternating_half_step(major_sections, device)
+    if not staggered:
+        phases = torch.zeros_like(phases)
     vertex_ring, minor_angle = _ring_vertex_angles(sizes, phases)
     major_angle = 2 * math.pi * vertex_ring.to(torch.float64) / major_sections
     distance_to_axis = major_radius + minor_radius * torch.cos(minor_angle)
