@@ -22,3 +22,9 @@ def test_analytic_sphere_smallest_run(tmp_path):
 def test_bench_operators_smallest_run():
     table = load("bench_operators").main(["--levels", "2", "--repeats", "1"])
     assert "| 162 |" in table
+
+
+def test_bench_trace_smallest_run():
+    table = load("bench_trace").main(["--quick", "--sections", "24", "9", "--seeds", "4", "--steps", "0.5"])
+    assert "| torchflow.trace" in table and "| VTK surface streamlines" in table
+    assert "| 0/4 |" in table  # the tracer slides along the circles instead of stopping
