@@ -295,6 +295,15 @@ class Tracer:
         opposite_to_halfedge = torch.tensor([1, 2, 0], device=self.mesh.device)
         self.neighbour_face = face_across[:, opposite_to_halfedge]
         self.neighbour_corner = corner_across[:, opposite_to_halfedge]
+        # The walk addresses corners by flat id 3f + a (a lookup in a flat table is far cheaper
+        # than 2-D advanced indexing): the neighbour's corner across the edge opposite 3f + a
+        # (−1: none), and the next and previous corner of the same face.
+        self.across_corner = torch.where(
+            self.neighbour_face >= 0, 3 * self.neighbour_face + self.neighbour_corner, -1
+        ).reshape(-1)
+        corner = torch.arange(n_halfedges, device=self.mesh.device)
+        self.next_corner = corner - corner % 3 + (corner + 1) % 3
+        self.previous_corner = corner - corner % 3 + (corner + 2) % 3
 
     def _build_vertex_fans(self):
         """vertex_corners[i]: the corners 3f + a at vertex i, padded with −1."""
@@ -396,6 +405,12 @@ def _unit_barycentric(corner, dtype):
     return (torch.arange(3, device=corner.device) == corner[:, None]).to(dtype)
 
 
+def _lookup(table, index):
+    """``table[index]`` for a 1-D table: index_select, as ``take`` and advanced indexing are much
+    slower on the CPU (take by orders of magnitude when the threads are contended)."""
+    return table.index_select(0, index.reshape(-1)).view(index.shape)
+
+
 def _snap(bary):
     """Snap coordinates within rounding of 0 to exactly 0 and renormalise."""
     bary = torch.where(bary < _SNAP_EPS * torch.finfo(bary.dtype).eps, 0, bary)
@@ -424,6 +439,7 @@ class _Walk:
         self.rates = torch.where(parallel, 0, rates)
         self.cosines = torch.where(parallel, 0, self.cosines)
         self.slide_speed = self._slide_speeds(velocity)
+        self.moving_corner = (self.speed > 0).repeat_interleave(3)
 
         n_seeds = face.shape[0]
         self.face, self.bary = face.clone(), bary.clone()
@@ -459,12 +475,12 @@ class _Walk:
         resting = speed.abs() <= _SNAP_EPS * torch.finfo(speed.dtype).eps * scale
         return torch.where(slides & ~resting, speed, 0)
 
-    def _slide_rates(self, face, corner, speed):
-        """(n, 3) barycentric rates of a motion at ``speed`` along the edge of ``face`` opposite
-        ``corner`` (+ from corner+1 to corner+2)."""
-        per_length = speed / self.tracer.edge_lengths[face, corner]
-        slot = (torch.arange(3, device=face.device) - corner[:, None]) % 3
-        return torch.where(slot == 1, -per_length[:, None], torch.where(slot == 2, per_length[:, None], 0))
+    def _slide_rates(self, corner, speed):
+        """(n, 3) barycentric rates of a motion at ``speed`` along the edge opposite the flat
+        corner ids ``corner`` (+ from corner+1 to corner+2)."""
+        per_length = (speed / _lookup(self.tracer.edge_lengths.reshape(-1), corner))[:, None]
+        slot = (torch.arange(3, device=corner.device) - corner[:, None] % 3) % 3
+        return torch.where(slot == 1, -per_length, torch.where(slot == 2, per_length, 0))
 
     def run(self) -> TraceResult:
         everyone = torch.arange(self.face.shape[0], device=self.face.device)
@@ -484,97 +500,93 @@ class _Walk:
         return self._result()
 
     def _stop(self, index, mask, reason):
-        self.code[index] = torch.where(mask, _CODE[reason], self.code[index])
+        self.code.index_copy_(0, index, torch.where(mask, _CODE[reason], self.code.index_select(0, index)))
 
     def _resolve(self, index):
         """Put the seeds in ``index`` on the segment they move along next (a face's field, or
         sliding along an edge), or stop them."""
-        faces, rates, slide_speed = self.faces, self.rates, self.slide_speed
-        face, bary = self.face[index], self.bary[index]
+        tracer = self.tracer
+        rates, cosines, slide = self.rates.reshape(-1), self.cosines.reshape(-1), self.slide_speed.reshape(-1)
+        face, bary = self.face.index_select(0, index), self.bary.index_select(0, index)
         on_zero = bary == 0
         n_zero = on_zero.sum(1)
+        corners = 3 * face[:, None] + torch.arange(3, device=face.device)
 
         # On a vertex: the face around it whose wedge contains its own field ...
-        vertex = faces[face].gather(1, bary.argmax(1, keepdim=True)).squeeze(1)
-        fan = self.tracer.vertex_corners[vertex]
+        vertex = _lookup(self.faces.reshape(-1), corners.gather(1, bary.argmax(1, keepdim=True)).squeeze(1))
+        fan = tracer.vertex_corners.index_select(0, vertex)
         in_fan = fan >= 0
-        fan_face, fan_corner = fan.clamp_min(0) // 3, fan.clamp_min(0) % 3
-        fan_rates, fan_cosines = rates[fan_face], self.cosines[fan_face]
-        leaves_vertex = fan_rates.gather(2, fan_corner[..., None]).squeeze(2) < 0
-        next_cosine = fan_cosines.gather(2, ((fan_corner + 1) % 3)[..., None]).squeeze(2)
-        previous_cosine = fan_cosines.gather(2, ((fan_corner + 2) % 3)[..., None]).squeeze(2)
-        enters = in_fan & leaves_vertex & (next_cosine >= 0) & (previous_cosine >= 0)
+        fan = fan.clamp_min(0)
+        following, preceding = _lookup(tracer.next_corner, fan), _lookup(tracer.previous_corner, fan)
+        next_cosine, previous_cosine = _lookup(cosines, following), _lookup(cosines, preceding)
+        enters = in_fan & (_lookup(rates, fan) < 0) & (next_cosine >= 0) & (previous_cosine >= 0)
         centrality = torch.where(enters, torch.minimum(next_cosine, previous_cosine), -math.inf)
-        best = centrality.argmax(1, keepdim=True)
+        entered = fan.gather(1, centrality.argmax(1, keepdim=True)).squeeze(1)
         on_vertex = n_zero == 2
         vertex_enters = on_vertex & enters.any(1)
-        vertex_face = fan_face.gather(1, best).squeeze(1)
-        vertex_bary = _unit_barycentric(fan_corner.gather(1, best).squeeze(1), bary.dtype)
         # ... else the edge at it whose sliding velocity leaves it fastest. Of a fan corner's two
-        # edges, the one opposite corner+2 starts at the vertex, the one opposite corner+1 ends there.
-        edge_corners = torch.stack([(fan_corner + 2) % 3, (fan_corner + 1) % 3], dim=2)
-        edge_speeds = slide_speed[fan_face[..., None], edge_corners]
-        outward = torch.where(in_fan[..., None], edge_speeds * edge_speeds.new_tensor([1.0, -1.0]), 0)
-        outward = outward.flatten(1)
+        # edges, the one opposite the preceding corner starts at the vertex, the one opposite the
+        # following corner ends there.
+        edges = torch.cat([preceding, following], 1)
+        outward = torch.where(
+            torch.cat([in_fan, in_fan], 1), torch.cat([_lookup(slide, preceding), -_lookup(slide, following)], 1), 0
+        )
         best_edge = outward.argmax(1, keepdim=True)
         vertex_slides = on_vertex & ~vertex_enters & (outward.gather(1, best_edge).squeeze(1) > 0)
         vertex_stuck = on_vertex & ~vertex_enters & ~vertex_slides
-        slide_face = fan_face.gather(1, best_edge // 2).squeeze(1)
-        slide_vertex_corner = fan_corner.gather(1, best_edge // 2).squeeze(1)
-        slide_edge = edge_corners.flatten(1).gather(1, best_edge).squeeze(1)
+        slide_edge = edges.gather(1, best_edge).squeeze(1)
+        slide_start = fan.gather(1, best_edge % fan.shape[1]).squeeze(1)
 
         # On an edge with the field pointing out of the face: cross it now, no segment, unless the
         # neighbour's field pushes back, when the path slides along the edge.
-        edge_corner = on_zero.to(torch.int8).argmax(1)
-        leaves_face = (n_zero == 1) & (rates[face, edge_corner] < 0)
-        across = self.tracer.neighbour_face[face, edge_corner]
+        edge = corners.gather(1, on_zero.to(torch.int8).argmax(1, keepdim=True)).squeeze(1)
+        leaves_face = (n_zero == 1) & (_lookup(rates, edge) < 0)
+        across = _lookup(tracer.across_corner, edge)
         hits_boundary = leaves_face & (across < 0)
         across = across.clamp_min(0)
-        entry_corner = self.tracer.neighbour_corner[face, edge_corner]
-        pushed_back = leaves_face & ~hits_boundary & (rates[across, entry_corner] < 0)
-        edge_slides = pushed_back & (slide_speed[face, edge_corner] != 0)
+        pushed_back = leaves_face & ~hits_boundary & (_lookup(rates, across) < 0)
+        edge_slides = pushed_back & (_lookup(slide, edge) != 0)
         crosses = leaves_face & ~hits_boundary & ~pushed_back
-        same_vertex = faces[face][:, :, None] == faces[across][:, None, :]
+        across_face = across // 3
+        same_vertex = self.faces.index_select(0, face)[:, :, None] == self.faces.index_select(0, across_face)[:, None, :]
         across_bary = (bary[:, :, None] * same_vertex).sum(1)
 
         face = torch.where(
-            vertex_enters, vertex_face, torch.where(vertex_slides, slide_face, torch.where(crosses, across, face))
+            vertex_enters, entered // 3,
+            torch.where(vertex_slides, slide_edge // 3, torch.where(crosses, across_face, face)),
         )
+        vertex_corner = torch.where(vertex_enters, entered, slide_start) % 3
         bary = torch.where(
-            vertex_enters[:, None], vertex_bary,
-            torch.where(
-                vertex_slides[:, None], _unit_barycentric(slide_vertex_corner, bary.dtype),
-                torch.where(crosses[:, None], across_bary, bary),
-            ),
+            on_vertex[:, None] & ~vertex_stuck[:, None], _unit_barycentric(vertex_corner, bary.dtype),
+            torch.where(crosses[:, None], across_bary, bary),
         )
-        self.face[index], self.bary[index] = face, bary
+        self.face.index_copy_(0, index, face)
+        self.bary.index_copy_(0, index, bary)
         slides = vertex_slides | edge_slides
-        slide_along = torch.where(vertex_slides, slide_edge, edge_corner)
-        motion = torch.where(
-            slides[:, None],
-            self._slide_rates(face, slide_along, slide_speed[face, slide_along]),
-            rates[face],
-        )
-        self.motion_rates[index] = motion
-        self.motion_speed[index] = torch.where(slides, slide_speed[face, slide_along].abs(), self.speed[face])
+        along = torch.where(vertex_slides, slide_edge, edge)
+        slide_speed = _lookup(slide, along)
+        motion = torch.where(slides[:, None], self._slide_rates(along, slide_speed), self.rates.index_select(0, face))
+        self.motion_rates.index_copy_(0, index, motion)
+        self.motion_speed.index_copy_(0, index, torch.where(slides, slide_speed.abs(), _lookup(self.speed, face)))
 
-        still_field = ~((self.speed[fan_face] > 0) & in_fan).any(1)
-        boundary = hits_boundary | (vertex_stuck & self.tracer.boundary_vertex[vertex] & ~still_field)
+        still_field = ~(_lookup(self.moving_corner, fan) & in_fan).any(1)
+        boundary = hits_boundary | (vertex_stuck & _lookup(tracer.boundary_vertex, vertex) & ~still_field)
         no_exit = ~(motion < 0).any(1)
         sink = (pushed_back & ~edge_slides) | (vertex_stuck & ~boundary) | no_exit
-        self._stop(index, (self.code[index] == _RUNNING) & boundary, StopReason.BOUNDARY)
-        self._stop(index, (self.code[index] == _RUNNING) & sink, StopReason.SINK)
+        running = self.code.index_select(0, index) == _RUNNING
+        self._stop(index, running & boundary, StopReason.BOUNDARY)
+        self._stop(index, running & ~boundary & sink, StopReason.SINK)
 
     def _move(self, index):
         """One straight segment for each seed in ``index``: to the face's exit edge or a limit."""
-        face, bary = self.face[index], self.bary[index]
-        rates = self.motion_rates[index]
+        bary = self.bary.index_select(0, index)
+        rates = self.motion_rates.index_select(0, index)
         exit_times = torch.where(rates < 0, bary / -torch.where(rates < 0, rates, -1), math.inf)
         # argmin and a gather: min(dim) with indices is ~1000× slower on small CPU tensors (torch 2.13).
         exit_corner = exit_times.argmin(1)
         exit_time = exit_times.gather(1, exit_corner[:, None]).squeeze(1)
-        speed = self.motion_speed[index]
-        length, time = self.length[index], self.time[index]
+        speed = self.motion_speed.index_select(0, index)
+        length, time = self.length.index_select(0, index), self.time.index_select(0, index)
         length_left = (self.max_length - length) / speed
         time_left = self.max_time - time
         reaches_length = length_left <= torch.minimum(exit_time, time_left)
@@ -583,20 +595,22 @@ class _Walk:
 
         moved = bary + duration[:, None] * rates
         exits = ~reaches_length & ~reaches_time
-        exit_mask = exits[:, None] & (torch.arange(3, device=face.device) == exit_corner[:, None])
-        self.bary[index] = _snap(torch.where(exit_mask, 0, moved.clamp_min(0)))
-        self.length[index] = torch.where(reaches_length, self.max_length, length + duration * speed)
-        self.time[index] = torch.where(reaches_time, self.max_time, time + duration)
-        self.steps[index] += 1
+        exit_mask = exits[:, None] & (torch.arange(3, device=index.device) == exit_corner[:, None])
+        self.bary.index_copy_(0, index, _snap(torch.where(exit_mask, 0, moved.clamp_min(0))))
+        self.length.index_copy_(0, index, torch.where(reaches_length, self.max_length, length + duration * speed))
+        self.time.index_copy_(0, index, torch.where(reaches_time, self.max_time, time + duration))
+        self.steps.index_add_(0, index, torch.ones_like(index))
         self._stop(index, reaches_length, StopReason.LENGTH)
         self._stop(index, reaches_time, StopReason.TIME)
-        self._stop(index, (self.code[index] == _RUNNING) & (self.steps[index] >= self.max_steps), StopReason.STEP_LIMIT)
+        steps_out = (self.code.index_select(0, index) == _RUNNING) & (self.steps.index_select(0, index) >= self.max_steps)
+        self._stop(index, steps_out, StopReason.STEP_LIMIT)
 
     def _record(self, index):
-        face, bary = self.face[index], self.bary[index]
-        point = torch.einsum("sa,sac->sc", bary, self.tracer.corners[face])
-        self.records.append((index, self.counts[index], point, face, bary, self.time[index], self.length[index]))
-        self.counts[index] += 1
+        face, bary = self.face.index_select(0, index), self.bary.index_select(0, index)
+        point = torch.einsum("sa,sac->sc", bary, self.tracer.corners.index_select(0, face))
+        time, length = self.time.index_select(0, index), self.length.index_select(0, index)
+        self.records.append((index, self.counts.index_select(0, index), point, face, bary, time, length))
+        self.counts.index_add_(0, index, torch.ones_like(index))
 
     def _result(self) -> TraceResult:
         seed, slot, point, face, bary, time, length = (torch.cat(column) for column in zip(*self.records))
