@@ -81,6 +81,7 @@ from typing import List, Optional, Sequence, Union
 
 import torch
 
+from ._gather import gather_rows
 from .mesh import TriMesh
 from .operators.covariant_derivative import check_face_field, check_tangent
 from .operators.grad import hat_gradients
@@ -295,8 +296,8 @@ class Tracer:
         opposite_to_halfedge = torch.tensor([1, 2, 0], device=self.mesh.device)
         self.neighbour_face = face_across[:, opposite_to_halfedge]
         self.neighbour_corner = corner_across[:, opposite_to_halfedge]
-        # The walk addresses corners by flat id 3f + a (a lookup in a flat table is far cheaper
-        # than 2-D advanced indexing): the neighbour's corner across the edge opposite 3f + a
+        # The walk addresses corners by flat id 3f + a (a gather from a flat table is far cheaper
+        # than 2-D advanced indexing, and ``take`` is slower still when the threads are contended): the neighbour's corner across the edge opposite 3f + a
         # (−1: none), and the next and previous corner of the same face.
         self.across_corner = torch.where(
             self.neighbour_face >= 0, 3 * self.neighbour_face + self.neighbour_corner, -1
@@ -405,12 +406,6 @@ def _unit_barycentric(corner, dtype):
     return (torch.arange(3, device=corner.device) == corner[:, None]).to(dtype)
 
 
-def _lookup(table, index):
-    """``table[index]`` for a 1-D table: index_select, as ``take`` and advanced indexing are much
-    slower on the CPU (take by orders of magnitude when the threads are contended)."""
-    return table.index_select(0, index.reshape(-1)).view(index.shape)
-
-
 def _snap(bary):
     """Snap coordinates within rounding of 0 to exactly 0 and renormalise."""
     bary = torch.where(bary < _SNAP_EPS * torch.finfo(bary.dtype).eps, 0, bary)
@@ -478,7 +473,7 @@ class _Walk:
     def _slide_rates(self, corner, speed):
         """(n, 3) barycentric rates of a motion at ``speed`` along the edge opposite the flat
         corner ids ``corner`` (+ from corner+1 to corner+2)."""
-        per_length = (speed / _lookup(self.tracer.edge_lengths.reshape(-1), corner))[:, None]
+        per_length = (speed / gather_rows(self.tracer.edge_lengths.reshape(-1), corner))[:, None]
         slot = (torch.arange(3, device=corner.device) - corner[:, None] % 3) % 3
         return torch.where(slot == 1, -per_length, torch.where(slot == 2, per_length, 0))
 
@@ -513,13 +508,13 @@ class _Walk:
         corners = 3 * face[:, None] + torch.arange(3, device=face.device)
 
         # On a vertex: the face around it whose wedge contains its own field ...
-        vertex = _lookup(self.faces.reshape(-1), corners.gather(1, bary.argmax(1, keepdim=True)).squeeze(1))
+        vertex = gather_rows(self.faces.reshape(-1), corners.gather(1, bary.argmax(1, keepdim=True)).squeeze(1))
         fan = tracer.vertex_corners.index_select(0, vertex)
         in_fan = fan >= 0
         fan = fan.clamp_min(0)
-        following, preceding = _lookup(tracer.next_corner, fan), _lookup(tracer.previous_corner, fan)
-        next_cosine, previous_cosine = _lookup(cosines, following), _lookup(cosines, preceding)
-        enters = in_fan & (_lookup(rates, fan) < 0) & (next_cosine >= 0) & (previous_cosine >= 0)
+        following, preceding = gather_rows(tracer.next_corner, fan), gather_rows(tracer.previous_corner, fan)
+        next_cosine, previous_cosine = gather_rows(cosines, following), gather_rows(cosines, preceding)
+        enters = in_fan & (gather_rows(rates, fan) < 0) & (next_cosine >= 0) & (previous_cosine >= 0)
         centrality = torch.where(enters, torch.minimum(next_cosine, previous_cosine), -math.inf)
         entered = fan.gather(1, centrality.argmax(1, keepdim=True)).squeeze(1)
         on_vertex = n_zero == 2
@@ -529,7 +524,7 @@ class _Walk:
         # following corner ends there.
         edges = torch.cat([preceding, following], 1)
         outward = torch.where(
-            torch.cat([in_fan, in_fan], 1), torch.cat([_lookup(slide, preceding), -_lookup(slide, following)], 1), 0
+            torch.cat([in_fan, in_fan], 1), torch.cat([gather_rows(slide, preceding), -gather_rows(slide, following)], 1), 0
         )
         best_edge = outward.argmax(1, keepdim=True)
         vertex_slides = on_vertex & ~vertex_enters & (outward.gather(1, best_edge).squeeze(1) > 0)
@@ -540,12 +535,12 @@ class _Walk:
         # On an edge with the field pointing out of the face: cross it now, no segment, unless the
         # neighbour's field pushes back, when the path slides along the edge.
         edge = corners.gather(1, on_zero.to(torch.int8).argmax(1, keepdim=True)).squeeze(1)
-        leaves_face = (n_zero == 1) & (_lookup(rates, edge) < 0)
-        across = _lookup(tracer.across_corner, edge)
+        leaves_face = (n_zero == 1) & (gather_rows(rates, edge) < 0)
+        across = gather_rows(tracer.across_corner, edge)
         hits_boundary = leaves_face & (across < 0)
         across = across.clamp_min(0)
-        pushed_back = leaves_face & ~hits_boundary & (_lookup(rates, across) < 0)
-        edge_slides = pushed_back & (_lookup(slide, edge) != 0)
+        pushed_back = leaves_face & ~hits_boundary & (gather_rows(rates, across) < 0)
+        edge_slides = pushed_back & (gather_rows(slide, edge) != 0)
         crosses = leaves_face & ~hits_boundary & ~pushed_back
         across_face = across // 3
         same_vertex = self.faces.index_select(0, face)[:, :, None] == self.faces.index_select(0, across_face)[:, None, :]
@@ -564,13 +559,13 @@ class _Walk:
         self.bary.index_copy_(0, index, bary)
         slides = vertex_slides | edge_slides
         along = torch.where(vertex_slides, slide_edge, edge)
-        slide_speed = _lookup(slide, along)
+        slide_speed = gather_rows(slide, along)
         motion = torch.where(slides[:, None], self._slide_rates(along, slide_speed), self.rates.index_select(0, face))
         self.motion_rates.index_copy_(0, index, motion)
-        self.motion_speed.index_copy_(0, index, torch.where(slides, slide_speed.abs(), _lookup(self.speed, face)))
+        self.motion_speed.index_copy_(0, index, torch.where(slides, slide_speed.abs(), gather_rows(self.speed, face)))
 
-        still_field = ~(_lookup(self.moving_corner, fan) & in_fan).any(1)
-        boundary = hits_boundary | (vertex_stuck & _lookup(tracer.boundary_vertex, vertex) & ~still_field)
+        still_field = ~(gather_rows(self.moving_corner, fan) & in_fan).any(1)
+        boundary = hits_boundary | (vertex_stuck & gather_rows(tracer.boundary_vertex, vertex) & ~still_field)
         no_exit = ~(motion < 0).any(1)
         sink = (pushed_back & ~edge_slides) | (vertex_stuck & ~boundary) | no_exit
         running = self.code.index_select(0, index) == _RUNNING
