@@ -1,4 +1,4 @@
-"""Face-walking tracer for piecewise-constant tangent fields: the classical reference.
+"""Face-walking tracer for piecewise-constant tangent fields, sliding along edges (Filippov).
 
 Algorithm
 ---------
@@ -7,6 +7,16 @@ face f the path is the straight segment p + τ v_f until it reaches an edge, whe
 the neighbouring face from the same point (its barycentric coordinates on the shared edge are
 copied to the matching corners of the new face). Time is the field's own parameter, |v_f| is the
 speed: a segment of length ℓ in face f takes ℓ / |v_f|.
+
+Where the fields of both faces push onto their shared edge the discrete field is discontinuous and
+has no classical solution there; the path follows the Filippov solution and *slides* along the
+edge with the convex combination of the two face velocities that is parallel to it,
+
+    w = (p_g v_f + p_f v_g) / (p_f + p_g),
+
+p_f, p_g > 0 being the speeds at which v_f and v_g push onto the edge (normal to it, each in its
+own face). The fields are constant along the edge, so a sliding path runs to the edge's end (or a
+limit); time and length along it follow |w|.
 
 Motion is computed in barycentric coordinates. Moving with velocity w, corner a's coordinate
 changes at the rate r_a = ⟨∇φ_a, w⟩ (r sums to 0), so the exit time is
@@ -17,6 +27,15 @@ minimising corner. Exit coordinates are set to exactly 0, which is what lets the
 All seeds advance together, vectorised over the seeds still running; the Python loop runs over
 steps (one host sync per step, for the set of running seeds). Nothing leaves the device.
 
+Which rule runs where
+---------------------
+* **Inside a face**: the straight segment along v_f.
+* **On an edge**: cross it if the current face's field points out across it and the neighbour's
+  does not point back; slide along it (w above) if both push onto it; stop (``"sink"``) if both
+  push onto it with no component along it (w = 0: every point of the edge is at rest).
+* **On a vertex**: enter a face whose wedge contains its own field; else slide along an edge whose
+  sliding velocity leaves the vertex; stop otherwise (no direction leaves the vertex).
+
 Degenerate cases, and the choice made for each
 ----------------------------------------------
 * **Rates within rounding of 0.** A rate whose cosine |⟨∇φ_a, w⟩| / (|∇φ_a| |w|) is below
@@ -26,18 +45,22 @@ Degenerate cases, and the choice made for each
 * **Point on an edge** (one barycentric coordinate 0; seeds given so, or after a crossing). If the
   field of the current face points out across that edge the path crosses at once, with no segment.
   If the neighbour's field also points out across the edge (the field points *into* the edge from
-  both sides) the path stops, reason ``"sink"``: it does **not** slide along the edge. A field
+  both sides) the path slides along the edge, in the face it was reached in, or stops (``"sink"``)
+  where the sliding speed is within rounding (``128·eps`` of the faces' speeds) of 0. A field
   parallel to the edge makes the path run along it.
 * **Point on a vertex** (two coordinates 0: vertex seeds, or a path hitting a vertex). The path
   continues in the face around the vertex whose corner wedge contains that face's own field, i.e.
   whose field leaves the vertex and points into the face (both other corners' rates ≥ 0). Because
   the field is discontinuous several faces may qualify; the one whose field is farthest from the
   wedge's sides (largest smallest cosine to the two inward edge normals) wins, ties to the first
-  in face order. If none qualifies the path stops: reason ``"boundary"`` on a boundary vertex
-  (unless the field is zero on every face around it), ``"sink"`` elsewhere. Coordinates below ``128·eps`` after a step are snapped to 0, so a path that
-  passes through a vertex up to rounding is treated as passing through it.
+  in face order. If no face qualifies, the path slides along the edge at the vertex whose
+  sliding velocity leaves it fastest (faces first: a face that takes the path is a classical
+  solution, sliding only the Filippov one). If neither exists no direction leaves the vertex and
+  the path stops: reason ``"boundary"`` on a boundary vertex (unless the field is zero on every
+  face around it), ``"sink"`` elsewhere. Coordinates below ``128·eps`` after a step are snapped
+  to 0, so a path that passes through a vertex up to rounding is treated as passing through it.
 * **Boundary edge** (or a non-manifold edge, which has no single neighbour): stop, reason
-  ``"boundary"``, at the point where the path reached it.
+  ``"boundary"``, at the point where the path reached it; paths never slide along such edges.
 * **Zero field** on the current face: stop, reason ``"sink"`` (there is no separate reason).
 * **Cycles** and very long paths: stop after ``max_steps`` segments, reason ``"step limit"``.
 * **Non-tangent fields**: the normal component is dropped (it has no rate), with the same
@@ -58,6 +81,7 @@ from typing import List, Optional, Sequence, Union
 
 import torch
 
+from ._gather import gather_rows
 from .mesh import TriMesh
 from .operators.covariant_derivative import check_face_field, check_tangent
 from .operators.grad import hat_gradients
@@ -101,10 +125,12 @@ class TraceResult:
     Attributes
     ----------
     points : (S, K, 3) tensor
-        Polyline vertices: the seed, then the end of each straight segment.
+        Polyline vertices: the seed, then the end of each straight segment (in a face or sliding
+        along an edge).
     faces : (S, K) long tensor
         Face of each point: for point 0 the face the path starts into, for later points the face
-        of the segment that reached them (for a point on an edge, the face it was reached in).
+        of the segment that reached them (for a point on an edge, the face it was reached in; for
+        a segment sliding along an edge, one of the edge's two faces).
     barycentric : (S, K, 3) tensor
         Barycentric coordinates of each point in ``faces``, in the corner order of ``mesh.faces``.
     counts : (S,) long tensor
@@ -245,6 +271,10 @@ class Tracer:
             self.corners = vertices[faces]
             self.gradients = hat_gradients(vertices, faces)
             self.gradient_norms = torch.linalg.vector_norm(self.gradients, dim=2)
+            # Edge opposite corner a, directed from corner a+1 to corner a+2: (|F|, 3, 3) and (|F|, 3).
+            edges = self.corners[:, [2, 0, 1]] - self.corners[:, [1, 2, 0]]
+            self.edge_lengths = torch.linalg.vector_norm(edges, dim=2)
+            self.edge_directions = edges / self.edge_lengths[..., None]
             self._build_neighbours()
             self._build_vertex_fans()
 
@@ -266,6 +296,15 @@ class Tracer:
         opposite_to_halfedge = torch.tensor([1, 2, 0], device=self.mesh.device)
         self.neighbour_face = face_across[:, opposite_to_halfedge]
         self.neighbour_corner = corner_across[:, opposite_to_halfedge]
+        # The walk addresses corners by flat id 3f + a (a gather from a flat table is far cheaper
+        # than 2-D advanced indexing, and ``take`` is slower still when the threads are contended): the neighbour's corner across the edge opposite 3f + a
+        # (−1: none), and the next and previous corner of the same face.
+        self.across_corner = torch.where(
+            self.neighbour_face >= 0, 3 * self.neighbour_face + self.neighbour_corner, -1
+        ).reshape(-1)
+        corner = torch.arange(n_halfedges, device=self.mesh.device)
+        self.next_corner = corner - corner % 3 + (corner + 1) % 3
+        self.previous_corner = corner - corner % 3 + (corner + 2) % 3
 
     def _build_vertex_fans(self):
         """vertex_corners[i]: the corners 3f + a at vertex i, padded with −1."""
@@ -394,6 +433,8 @@ class _Walk:
         parallel = self.cosines.abs() < _SNAP_EPS * torch.finfo(rates.dtype).eps
         self.rates = torch.where(parallel, 0, rates)
         self.cosines = torch.where(parallel, 0, self.cosines)
+        self.slide_speed = self._slide_speeds(velocity)
+        self.moving_corner = (self.speed > 0).repeat_interleave(3)
 
         n_seeds = face.shape[0]
         self.face, self.bary = face.clone(), bary.clone()
@@ -402,7 +443,39 @@ class _Walk:
         self.steps = torch.zeros(n_seeds, dtype=torch.long, device=v.device)
         self.counts = torch.zeros(n_seeds, dtype=torch.long, device=v.device)
         self.code = torch.full((n_seeds,), _RUNNING, dtype=torch.long, device=v.device)
+        # Barycentric rates and speed of the segment each running seed moves on next.
+        self.motion_rates = torch.zeros(n_seeds, 3, dtype=v.dtype, device=v.device)
+        self.motion_speed = zeros.clone()
         self.records = []
+
+    def _slide_speeds(self, velocity):
+        """(|F|, 3) Filippov speed along the edge opposite corner a (signed, + from corner a+1 to
+        a+2); 0 where the fields of the two faces do not both push onto the edge.
+
+        With p_f, p_g > 0 the speeds at which v_f and v_g push onto the edge (normal to it, each in
+        its own face) and t_f, t_g their components along it, the convex combination parallel to
+        the edge is (p_g v_f + p_f v_g) / (p_f + p_g), of speed (p_g t_f + p_f t_g) / (p_f + p_g).
+        """
+        tracer = self.tracer
+        across, entry = tracer.neighbour_face, tracer.neighbour_corner
+        push = -self.rates / tracer.gradient_norms
+        push_across = push[across.clamp_min(0), entry]
+        along = torch.einsum("fac,fc->fa", tracer.edge_directions, velocity)
+        along_across = torch.einsum("fac,fac->fa", tracer.edge_directions, velocity[across.clamp_min(0)])
+        slides = (across >= 0) & (push > 0) & (push_across > 0)
+        total = torch.where(slides, push + push_across, 1)
+        speed = (push_across * along + push * along_across) / total
+        # A sliding speed within rounding of 0 is a resting point on the edge (a sink).
+        scale = torch.maximum(self.speed[:, None], self.speed[across.clamp_min(0)])
+        resting = speed.abs() <= _SNAP_EPS * torch.finfo(speed.dtype).eps * scale
+        return torch.where(slides & ~resting, speed, 0)
+
+    def _slide_rates(self, corner, speed):
+        """(n, 3) barycentric rates of a motion at ``speed`` along the edge opposite the flat
+        corner ids ``corner`` (+ from corner+1 to corner+2)."""
+        per_length = (speed / gather_rows(self.tracer.edge_lengths.reshape(-1), corner))[:, None]
+        slot = (torch.arange(3, device=corner.device) - corner[:, None] % 3) % 3
+        return torch.where(slot == 1, -per_length, torch.where(slot == 2, per_length, 0))
 
     def run(self) -> TraceResult:
         everyone = torch.arange(self.face.shape[0], device=self.face.device)
@@ -422,64 +495,93 @@ class _Walk:
         return self._result()
 
     def _stop(self, index, mask, reason):
-        self.code[index] = torch.where(mask, _CODE[reason], self.code[index])
+        self.code.index_copy_(0, index, torch.where(mask, _CODE[reason], self.code.index_select(0, index)))
 
     def _resolve(self, index):
-        """Put the seeds in ``index`` in the face they move into next, or stop them."""
-        faces, rates = self.faces, self.rates
-        face, bary = self.face[index], self.bary[index]
+        """Put the seeds in ``index`` on the segment they move along next (a face's field, or
+        sliding along an edge), or stop them."""
+        tracer = self.tracer
+        rates, cosines, slide = self.rates.reshape(-1), self.cosines.reshape(-1), self.slide_speed.reshape(-1)
+        face, bary = self.face.index_select(0, index), self.bary.index_select(0, index)
         on_zero = bary == 0
         n_zero = on_zero.sum(1)
+        corners = 3 * face[:, None] + torch.arange(3, device=face.device)
 
-        # On a vertex: the face around it whose wedge contains its own field.
-        vertex = faces[face].gather(1, bary.argmax(1, keepdim=True)).squeeze(1)
-        fan = self.tracer.vertex_corners[vertex]
+        # On a vertex: the face around it whose wedge contains its own field ...
+        vertex = gather_rows(self.faces.reshape(-1), corners.gather(1, bary.argmax(1, keepdim=True)).squeeze(1))
+        fan = tracer.vertex_corners.index_select(0, vertex)
         in_fan = fan >= 0
-        fan_face, fan_corner = fan.clamp_min(0) // 3, fan.clamp_min(0) % 3
-        fan_rates, fan_cosines = rates[fan_face], self.cosines[fan_face]
-        leaves_vertex = fan_rates.gather(2, fan_corner[..., None]).squeeze(2) < 0
-        next_cosine = fan_cosines.gather(2, ((fan_corner + 1) % 3)[..., None]).squeeze(2)
-        previous_cosine = fan_cosines.gather(2, ((fan_corner + 2) % 3)[..., None]).squeeze(2)
-        enters = in_fan & leaves_vertex & (next_cosine >= 0) & (previous_cosine >= 0)
+        fan = fan.clamp_min(0)
+        following, preceding = gather_rows(tracer.next_corner, fan), gather_rows(tracer.previous_corner, fan)
+        next_cosine, previous_cosine = gather_rows(cosines, following), gather_rows(cosines, preceding)
+        enters = in_fan & (gather_rows(rates, fan) < 0) & (next_cosine >= 0) & (previous_cosine >= 0)
         centrality = torch.where(enters, torch.minimum(next_cosine, previous_cosine), -math.inf)
-        best = centrality.argmax(1, keepdim=True)
+        entered = fan.gather(1, centrality.argmax(1, keepdim=True)).squeeze(1)
         on_vertex = n_zero == 2
-        vertex_continues = on_vertex & enters.any(1)
-        vertex_stuck = on_vertex & ~vertex_continues
-        vertex_face = fan_face.gather(1, best).squeeze(1)
-        vertex_bary = _unit_barycentric(fan_corner.gather(1, best).squeeze(1), bary.dtype)
+        vertex_enters = on_vertex & enters.any(1)
+        # ... else the edge at it whose sliding velocity leaves it fastest. Of a fan corner's two
+        # edges, the one opposite the preceding corner starts at the vertex, the one opposite the
+        # following corner ends there.
+        edges = torch.cat([preceding, following], 1)
+        outward = torch.where(
+            torch.cat([in_fan, in_fan], 1), torch.cat([gather_rows(slide, preceding), -gather_rows(slide, following)], 1), 0
+        )
+        best_edge = outward.argmax(1, keepdim=True)
+        vertex_slides = on_vertex & ~vertex_enters & (outward.gather(1, best_edge).squeeze(1) > 0)
+        vertex_stuck = on_vertex & ~vertex_enters & ~vertex_slides
+        slide_edge = edges.gather(1, best_edge).squeeze(1)
+        slide_start = fan.gather(1, best_edge % fan.shape[1]).squeeze(1)
 
-        # On an edge with the field pointing out of the face: cross it now, no segment.
-        edge_corner = on_zero.to(torch.int8).argmax(1)
-        leaves_face = (n_zero == 1) & (rates[face, edge_corner] < 0)
-        across = self.tracer.neighbour_face[face, edge_corner]
+        # On an edge with the field pointing out of the face: cross it now, no segment, unless the
+        # neighbour's field pushes back, when the path slides along the edge.
+        edge = corners.gather(1, on_zero.to(torch.int8).argmax(1, keepdim=True)).squeeze(1)
+        leaves_face = (n_zero == 1) & (gather_rows(rates, edge) < 0)
+        across = gather_rows(tracer.across_corner, edge)
         hits_boundary = leaves_face & (across < 0)
         across = across.clamp_min(0)
-        entry_corner = self.tracer.neighbour_corner[face, edge_corner]
-        pushed_back = leaves_face & ~hits_boundary & (rates[across, entry_corner] < 0)
+        pushed_back = leaves_face & ~hits_boundary & (gather_rows(rates, across) < 0)
+        edge_slides = pushed_back & (gather_rows(slide, edge) != 0)
         crosses = leaves_face & ~hits_boundary & ~pushed_back
-        same_vertex = faces[face][:, :, None] == faces[across][:, None, :]
+        across_face = across // 3
+        same_vertex = self.faces.index_select(0, face)[:, :, None] == self.faces.index_select(0, across_face)[:, None, :]
         across_bary = (bary[:, :, None] * same_vertex).sum(1)
 
-        face = torch.where(vertex_continues, vertex_face, torch.where(crosses, across, face))
-        bary = torch.where(vertex_continues[:, None], vertex_bary, torch.where(crosses[:, None], across_bary, bary))
-        self.face[index], self.bary[index] = face, bary
+        face = torch.where(
+            vertex_enters, entered // 3,
+            torch.where(vertex_slides, slide_edge // 3, torch.where(crosses, across_face, face)),
+        )
+        vertex_corner = torch.where(vertex_enters, entered, slide_start) % 3
+        bary = torch.where(
+            on_vertex[:, None] & ~vertex_stuck[:, None], _unit_barycentric(vertex_corner, bary.dtype),
+            torch.where(crosses[:, None], across_bary, bary),
+        )
+        self.face.index_copy_(0, index, face)
+        self.bary.index_copy_(0, index, bary)
+        slides = vertex_slides | edge_slides
+        along = torch.where(vertex_slides, slide_edge, edge)
+        slide_speed = gather_rows(slide, along)
+        motion = torch.where(slides[:, None], self._slide_rates(along, slide_speed), self.rates.index_select(0, face))
+        self.motion_rates.index_copy_(0, index, motion)
+        self.motion_speed.index_copy_(0, index, torch.where(slides, slide_speed.abs(), gather_rows(self.speed, face)))
 
-        still_field = ~((self.speed[fan_face] > 0) & in_fan).any(1)
-        boundary = hits_boundary | (vertex_stuck & self.tracer.boundary_vertex[vertex] & ~still_field)
-        no_exit = ~(rates[face] < 0).any(1)
-        sink = pushed_back | (vertex_stuck & ~boundary) | no_exit
-        self._stop(index, (self.code[index] == _RUNNING) & boundary, StopReason.BOUNDARY)
-        self._stop(index, (self.code[index] == _RUNNING) & sink, StopReason.SINK)
+        still_field = ~(gather_rows(self.moving_corner, fan) & in_fan).any(1)
+        boundary = hits_boundary | (vertex_stuck & gather_rows(tracer.boundary_vertex, vertex) & ~still_field)
+        no_exit = ~(motion < 0).any(1)
+        sink = (pushed_back & ~edge_slides) | (vertex_stuck & ~boundary) | no_exit
+        running = self.code.index_select(0, index) == _RUNNING
+        self._stop(index, running & boundary, StopReason.BOUNDARY)
+        self._stop(index, running & ~boundary & sink, StopReason.SINK)
 
     def _move(self, index):
         """One straight segment for each seed in ``index``: to the face's exit edge or a limit."""
-        face, bary = self.face[index], self.bary[index]
-        rates = self.rates[face]
+        bary = self.bary.index_select(0, index)
+        rates = self.motion_rates.index_select(0, index)
         exit_times = torch.where(rates < 0, bary / -torch.where(rates < 0, rates, -1), math.inf)
-        exit_time, exit_corner = exit_times.min(1)
-        speed = self.speed[face]
-        length, time = self.length[index], self.time[index]
+        # argmin and a gather: min(dim) with indices is ~1000× slower on small CPU tensors (torch 2.13).
+        exit_corner = exit_times.argmin(1)
+        exit_time = exit_times.gather(1, exit_corner[:, None]).squeeze(1)
+        speed = self.motion_speed.index_select(0, index)
+        length, time = self.length.index_select(0, index), self.time.index_select(0, index)
         length_left = (self.max_length - length) / speed
         time_left = self.max_time - time
         reaches_length = length_left <= torch.minimum(exit_time, time_left)
@@ -488,20 +590,22 @@ class _Walk:
 
         moved = bary + duration[:, None] * rates
         exits = ~reaches_length & ~reaches_time
-        exit_mask = exits[:, None] & (torch.arange(3, device=face.device) == exit_corner[:, None])
-        self.bary[index] = _snap(torch.where(exit_mask, 0, moved.clamp_min(0)))
-        self.length[index] = torch.where(reaches_length, self.max_length, length + duration * speed)
-        self.time[index] = torch.where(reaches_time, self.max_time, time + duration)
-        self.steps[index] += 1
+        exit_mask = exits[:, None] & (torch.arange(3, device=index.device) == exit_corner[:, None])
+        self.bary.index_copy_(0, index, _snap(torch.where(exit_mask, 0, moved.clamp_min(0))))
+        self.length.index_copy_(0, index, torch.where(reaches_length, self.max_length, length + duration * speed))
+        self.time.index_copy_(0, index, torch.where(reaches_time, self.max_time, time + duration))
+        self.steps.index_add_(0, index, torch.ones_like(index))
         self._stop(index, reaches_length, StopReason.LENGTH)
         self._stop(index, reaches_time, StopReason.TIME)
-        self._stop(index, (self.code[index] == _RUNNING) & (self.steps[index] >= self.max_steps), StopReason.STEP_LIMIT)
+        steps_out = (self.code.index_select(0, index) == _RUNNING) & (self.steps.index_select(0, index) >= self.max_steps)
+        self._stop(index, steps_out, StopReason.STEP_LIMIT)
 
     def _record(self, index):
-        face, bary = self.face[index], self.bary[index]
-        point = torch.einsum("sa,sac->sc", bary, self.tracer.corners[face])
-        self.records.append((index, self.counts[index], point, face, bary, self.time[index], self.length[index]))
-        self.counts[index] += 1
+        face, bary = self.face.index_select(0, index), self.bary.index_select(0, index)
+        point = torch.einsum("sa,sac->sc", bary, self.tracer.corners.index_select(0, face))
+        time, length = self.time.index_select(0, index), self.length.index_select(0, index)
+        self.records.append((index, self.counts.index_select(0, index), point, face, bary, time, length))
+        self.counts.index_add_(0, index, torch.ones_like(index))
 
     def _result(self) -> TraceResult:
         seed, slot, point, face, bary, time, length = (torch.cat(column) for column in zip(*self.records))
@@ -539,8 +643,9 @@ def trace(
     """Trace the flowlines of a piecewise-constant face field by walking across faces.
 
     Exact for the piecewise-constant field: straight segments along v_f inside each face, joined
-    on the edges (see the module documentation for the degenerate cases: seeds and paths on
-    edges and vertices, sinks, boundaries, zero fields).
+    on the edges, and Filippov sliding along the edges that both neighbouring fields push onto
+    (see the module documentation for which rule runs where: seeds and paths on edges and
+    vertices, sinks, boundaries, zero fields).
 
     Parameters
     ----------
