@@ -15,6 +15,7 @@ from .mesh import TriMesh  # noqa: E402
 from .tracer import StopReason, Tracer, TraceResult, trace  # noqa: E402
 from .operators import CovariantDerivative, covariant_derivative  # noqa: E402
 from .validation import MeshError, MeshWarning  # noqa: E402
+from . import nn  # noqa: E402  (after the package it builds on)
 
 __version__ = "0.1.0"
 
@@ -33,6 +34,7 @@ __all__ = [
     "fields",
     "flowlines",
     "meshes",
+    "nn",
     "operators",
     "trace",
 ]

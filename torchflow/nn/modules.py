@@ -1,7 +1,7 @@
 """``torch.nn`` layers: the flow exp(s D_v) as a layer, and parameterised tangent fields.
 
-All modules keep their per-mesh precomputation in buffers, so ``.to(device)`` and
-``.double()`` move them, and accept a leading batch dimension.
+The mesh-bound modules keep their per-mesh precomputation in buffers, so ``.to(device)``
+and ``.double()`` move them.
 
 * :class:`Flow` — ``Flow(mesh, t)(v, features)``: features (|V|, C) transported along
   the field v (|F|, 3): exp(s D_v) · features at n times, shape (n, |V|, C).
@@ -9,20 +9,32 @@ All modules keep their per-mesh precomputation in buffers, so ``.to(device)`` an
 * :class:`PotentialField` — v = grad f + J grad g from vertex potentials f, g.
 * :class:`SpectralField` — v = Σ_k α_k grad φ_k + β_k J grad φ_k over the first k
   Laplace–Beltrami eigenfunctions (the thesis's v_LB family).
+* :class:`MLPField` — one network for every mesh: per-face features (position, normal,
+  vertex features) → MLP → a vector projected to the face; it holds no mesh.
+
+``Flow`` also comes mesh-free, ``Flow(t=...)(mesh, v, features)``, like
+:func:`torchflow.nn.functional.flow`.
 """
 import torch
 from torch import nn
 
-from .expm import expm_multiply
-from .fields.spectral import combine_eigenfunction_gradients, eigenfunction_gradients
-from .flowlines import default_sample_count
-from .mesh import TriMesh
-from .operators import CovariantDerivative, hat_gradients
+from ..fields.spectral import combine_eigenfunction_gradients, eigenfunction_gradients
+from ..mesh import TriMesh
+from ..operators import hat_gradients
+from . import functional
 
 
 def _normalized(v, face_areas):
-    """v / β with β the area-weighted mean norm over the last two dims (…, |F|, 3)."""
+    """v / β with β the area-weighted mean norm over the last two dims (…, |F|, 3).
+
+    A zero field has no direction to keep: raise rather than return 0/0 = NaN.
+    """
     beta = (torch.linalg.vector_norm(v, dim=-1) * face_areas).sum(-1) / face_areas.sum()
+    if bool((beta == 0).any()):
+        raise ValueError(
+            "the field is zero on every face, so normalized=True (v / mean|v|) is undefined; "
+            "start from nonzero parameters or use normalized=False"
+        )
     return v / beta.unsqueeze(-1).unsqueeze(-1)
 
 
@@ -47,68 +59,71 @@ class _MeshModule(nn.Module):
 class Flow(_MeshModule):
     """Transport features along a tangent field: exp(s D_v) · features at n times.
 
+    Bound to one mesh, ``Flow(mesh, t)(v, features)``; mesh-free,
+    ``Flow(t=...)(mesh, v, features)`` for any mesh per call (a list of meshes is a
+    batch). Both call :func:`torchflow.nn.functional.flow`.
+
     Parameters
     ----------
-    mesh : TriMesh
+    mesh : TriMesh, optional
+        Binds the layer to this mesh (kept as buffers, so ``.to`` and ``.double()``
+        move it). Leave it out for a mesh-free layer.
     t : float, optional
         Final time; samples at ``linspace(0, t, n)``.
     n : int, optional
-        Samples, default round(300 |t| / r_M), at least 2.
+        Samples, default round(300 |t| / r_M) (per mesh for a mesh-free layer), at least 2.
     times : 1-D sequence, optional
         Explicit times instead of t and n.
-    method, tol : passed to :func:`torchflow.expm_multiply`.
+    method, tol, batch : passed to :func:`torchflow.nn.functional.flow`.
 
     Shapes
     ------
-    forward(v, features=None):
+    forward(v, features=None) when bound, forward(mesh, v, features=None) when mesh-free:
         v : (|F|, 3) or (B, |F|, 3)
         features : (|V|, C) or (B, |V|, C), default the vertex positions (C = 3, i.e.
             the flowlines from every vertex)
-        returns (n, |V|, C), or (B, n, |V|, C) for a batch.
+        returns (n, |V|, C), or (B, n, |V|, C) for a batch; lists for a list of meshes.
 
     Gradients flow to v (and through it to whatever produced it) and to the features.
     """
 
-    def __init__(self, mesh, t=None, n=None, *, times=None, method="krylov", tol=None):
-        super().__init__(mesh)
-        if times is None:
-            if t is None:
-                raise ValueError("give the flow time t or explicit times")
-            n = default_sample_count(mesh, t) if n is None else int(n)
-            if n < 2:
-                raise ValueError(f"n must be at least 2, got {n}")
-            times = torch.linspace(0.0, float(t), n, dtype=mesh.dtype)
-        elif t is not None or n is not None:
-            raise ValueError("give either t (and optionally n) or times, not both")
-        self.register_buffer("times", torch.as_tensor(times, dtype=mesh.dtype).reshape(-1))
-        self.method, self.tol = method, tol
-
-    def _build(self, v):
-        return CovariantDerivative.of(self.mesh)(v, check=False)
-
-    def forward(self, v, features=None):
-        n_vertices, n_faces = self.vertices.shape[0], self.faces.shape[0]
-        batched = v.ndim == 3
-        if v.shape[-2:] != (n_faces, 3) or v.ndim not in (2, 3):
-            raise ValueError(f"v must have shape (|F|, 3) or (B, |F|, 3) with |F| = {n_faces}, got {tuple(v.shape)}")
-        fields = v if batched else v.unsqueeze(0)
-        if features is None:
-            features = self.vertices.expand(fields.shape[0], -1, -1)
-        elif features.ndim == 2:
-            features = features.expand(fields.shape[0], -1, -1)
-        if features.ndim != 3 or features.shape[:2] != (fields.shape[0], n_vertices):
-            raise ValueError(
-                f"features must have shape (|V|, C) or (B, |V|, C) with |V| = {n_vertices} and B = {fields.shape[0]}, "
-                f"got {tuple(features.shape)}"
+    def __init__(self, mesh=None, t=None, n=None, *, times=None, method="krylov", tol=None, batch="auto"):
+        if mesh is not None and not isinstance(mesh, TriMesh):
+            raise TypeError(
+                f"mesh must be a torchflow.TriMesh or None, got {type(mesh).__name__}; "
+                "for a mesh-free layer write Flow(t=...)"
             )
-        outputs = [
-            expm_multiply(self._build(field), feature, self.times, method=self.method, tol=self.tol)
-            for field, feature in zip(fields, features)
-        ]
-        return torch.stack(outputs) if batched else outputs[0]
+        if batch not in functional.BATCH_MODES:
+            raise ValueError(f"batch must be one of {functional.BATCH_MODES}, got {batch!r}")
+        t, n, times = functional.check_grid(t, n, times)
+        if mesh is not None:
+            _MeshModule.__init__(self, mesh)
+            self.register_buffer("times", functional.flow_times(mesh, t, n, times))
+            t = n = None
+        else:
+            # A mesh-free layer with t keeps it and picks n per mesh (when not given).
+            nn.Module.__init__(self)
+            self.register_buffer("vertices", None)
+            self.register_buffer("faces", None)
+            self.register_buffer("times", times)
+        self.t, self.n = t, n
+        self.method, self.tol, self.batch = method, tol, batch
+
+    def forward(self, *args, **kwargs):
+        if self.vertices is not None:
+            return self._forward(self.mesh, *args, **kwargs)
+        return self._forward(*args, **kwargs)
+
+    def _forward(self, mesh, v, features=None):
+        grid = {"times": self.times} if self.times is not None else {"t": self.t, "n": self.n}
+        return functional.flow(mesh, v, features, method=self.method, tol=self.tol, batch=self.batch, **grid)
 
     def extra_repr(self):
-        return f"n_vertices={self.vertices.shape[0]}, n_times={self.times.shape[0]}, method={self.method!r}"
+        if self.vertices is None:
+            where = "mesh-free, " + (f"t={self.t}, n={self.n}" if self.times is None else f"n_times={self.times.shape[0]}")
+        else:
+            where = f"n_vertices={self.vertices.shape[0]}, n_times={self.times.shape[0]}"
+        return f"{where}, method={self.method!r}, batch={self.batch!r}"
 
 
 class FaceField(_MeshModule):
@@ -149,16 +164,29 @@ class PotentialField(_MeshModule):
     ----------
     mesh : TriMesh
     normalized : bool, default False
+        Divide by the area-weighted mean norm (a zero field then raises a ValueError).
+    f, g : (|V|,) tensors, optional
+        Initial potentials. Default zeros (the identity flow) when not normalized; when
+        normalized, a zero field has no direction, so the default is the linear functions
+        f = a·x, g = b·x with a, b drawn from ``torch``'s generator (a smooth nonzero
+        field on any curved or flat mesh, almost surely).
 
     Shapes
     ------
     forward() -> (|F|, 3); parameters ``f``, ``g``: (|V|,)
     """
 
-    def __init__(self, mesh, *, normalized=False):
+    def __init__(self, mesh, *, normalized=False, f=None, g=None):
         super().__init__(mesh)
-        self.f = nn.Parameter(torch.zeros(mesh.n_vertices, dtype=mesh.dtype, device=mesh.device))
-        self.g = nn.Parameter(torch.zeros(mesh.n_vertices, dtype=mesh.dtype, device=mesh.device))
+        for name, value in (("f", f), ("g", g)):
+            if value is None:
+                if normalized:
+                    value = mesh.vertices.detach() @ torch.randn(3, dtype=mesh.dtype).to(mesh.device)
+                else:
+                    value = torch.zeros(mesh.n_vertices, dtype=mesh.dtype, device=mesh.device)
+            if not isinstance(value, torch.Tensor) or value.shape != (mesh.n_vertices,):
+                raise ValueError(f"{name} must be a tensor of shape ({mesh.n_vertices},), got {getattr(value, 'shape', value)}")
+            setattr(self, name, nn.Parameter(value.detach().clone().to(device=mesh.device, dtype=mesh.dtype)))
         self.register_buffer("hat_gradients", hat_gradients(mesh.vertices, mesh.faces).detach())
         self.register_buffer("normals", mesh.face_normals.detach().clone())
         self.register_buffer("face_areas", mesh.face_areas.detach().clone())
@@ -206,3 +234,87 @@ class SpectralField(_MeshModule):
     def forward(self):
         v = combine_eigenfunction_gradients(self.eigen_gradients, self.normals, self.alpha, self.beta)
         return _normalized(v, self.face_areas) if self.normalized else v
+
+
+class MLPField(nn.Module):
+    """One network for the fields of many meshes: per-face features → MLP → tangent vector.
+
+    The input of face f is its centroid, centred at the mesh's area-weighted centroid
+    c_M and divided by r_M (so the weights see every mesh at one scale), its unit normal,
+    and the mean over its corners of optional per-vertex features:
+
+        v_f = r_M · P_f MLP([(x_f − c_M) / r_M, N_f, mean_{p ∈ f} h_p]),   P_f = I − N_f N_fᵀ
+
+    (the factor r_M makes a rotation ω × (x − c_M) a fixed function of the inputs on
+    meshes of any size). The weights hold no mesh: ``forward(mesh)`` works on any mesh.
+
+    Parameters
+    ----------
+    vertex_features : int, default 0
+        C, the number of per-vertex input channels.
+    hidden : sequence of int, default (64, 64)
+        Widths of the hidden layers.
+    activation : callable returning an nn.Module, default ``nn.SiLU``
+    normalized : bool, default False
+        Divide each mesh's field by its area-weighted mean norm.
+    dtype : torch.dtype, default torch.float64
+
+    Shapes
+    ------
+    forward(mesh, vertex_features=None):
+        vertex_features : (|V|, C)
+        returns (|F|, 3), tangent to the faces; a list of meshes (and of features) gives a list.
+    """
+
+    def __init__(self, vertex_features=0, hidden=(64, 64), *, activation=nn.SiLU, normalized=False, dtype=torch.float64):
+        super().__init__()
+        if int(vertex_features) != vertex_features or vertex_features < 0:
+            raise ValueError(f"vertex_features must be a non-negative integer, got {vertex_features!r}")
+        self.vertex_features = int(vertex_features)
+        widths = [6 + self.vertex_features, *hidden]
+        layers = []
+        for width_in, width_out in zip(widths[:-1], widths[1:]):
+            layers += [nn.Linear(width_in, width_out, dtype=dtype), activation()]
+        layers.append(nn.Linear(widths[-1], 3, dtype=dtype))
+        self.mlp = nn.Sequential(*layers)
+        self.normalized = normalized
+
+    def face_inputs(self, mesh, vertex_features=None):
+        """(|F|, 6 + C): the network's input on each face of ``mesh`` (see the class docs)."""
+        if not isinstance(mesh, TriMesh):
+            raise TypeError(f"mesh must be a torchflow.TriMesh, got {type(mesh).__name__}")
+        dtype = self.mlp[0].weight.dtype
+        if mesh.dtype != dtype:
+            raise TypeError(f"mesh is {mesh.dtype} but the network is {dtype}; convert one of them")
+        areas = mesh.face_areas
+        centroids = mesh.vertices[mesh.faces].mean(1)
+        centre = (centroids * areas.unsqueeze(1)).sum(0) / areas.sum()
+        inputs = [(centroids - centre) / mesh.characteristic_length, mesh.face_normals]
+        if self.vertex_features:
+            if vertex_features is None:
+                raise ValueError(f"this network takes vertex_features of shape (|V|, {self.vertex_features})")
+            if not isinstance(vertex_features, torch.Tensor) or vertex_features.shape != (mesh.n_vertices, self.vertex_features):
+                raise ValueError(
+                    f"vertex_features must have shape ({mesh.n_vertices}, {self.vertex_features}), "
+                    f"got {tuple(getattr(vertex_features, 'shape', ()))}"
+                )
+            if vertex_features.dtype != dtype:
+                raise TypeError(f"vertex_features has dtype {vertex_features.dtype} but the network is {dtype}")
+            inputs.append(vertex_features[mesh.faces].mean(1))
+        elif vertex_features is not None:
+            raise ValueError("this network was built with vertex_features=0 and takes no vertex features")
+        return torch.cat(inputs, dim=1)
+
+    def forward(self, mesh, vertex_features=None):
+        if isinstance(mesh, (list, tuple)):
+            features = [None] * len(mesh) if vertex_features is None else vertex_features
+            if len(features) != len(mesh):
+                raise ValueError(f"give one vertex_features tensor per mesh ({len(mesh)}), got {len(features)}")
+            return [self(m, h) for m, h in zip(mesh, features)]
+        raw = self.mlp(self.face_inputs(mesh, vertex_features))
+        normals = mesh.face_normals
+        v = mesh.characteristic_length * (raw - (raw * normals).sum(1, keepdim=True) * normals)
+        return _normalized(v, mesh.face_areas) if self.normalized else v
+
+    def extra_repr(self):
+        return f"vertex_features={self.vertex_features}, normalized={self.normalized}"
