@@ -44,3 +44,7 @@ class MatrixFree:
 
     def matmul(self, X):
         return self.matrix @ X
+
+
+#: Devices a device-capable test runs on: the CPU, and CUDA (skipped where there is none).
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA is not available"))]

@@ -287,7 +287,7 @@ class MLPField(nn.Module):
         if mesh.dtype != dtype:
             raise TypeError(f"mesh is {mesh.dtype} but the network is {dtype}; convert one of them")
         areas = mesh.face_areas
-        centroids = mesh.vertices[mesh.faces].mean(1)
+        centroids = mesh.face_centroids
         centre = (centroids * areas.unsqueeze(1)).sum(0) / areas.sum()
         inputs = [(centroids - centre) / mesh.characteristic_length, mesh.face_normals]
         if self.vertex_features:
