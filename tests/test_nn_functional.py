@@ -21,7 +21,7 @@ def dense_flow(mesh, v, features, times):
 def relative_error(out, ref):
     """Largest per-column error relative to that column's norm (a zero column must stay zero): (n, |V|, C) → float."""
     norms = torch.linalg.vector_norm(ref, dim=-2).clamp_min(torch.finfo(ref.dtype).tiny)
-    return float((torch.linalg.vector_norm(out - ref, dim=-2) / norms).max())
+    return float((torch.linalg.vector_norm(out - ref, dim=-2) / norms).max().detach())
 
 
 @pytest.fixture(scope="module")
