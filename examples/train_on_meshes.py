@@ -20,7 +20,6 @@ in ``DistributedDataParallel`` (gloo on the CPU, NCCL on GPUs), which averages t
 gradients: the same steps as one process on all meshes.
 """
 import argparse
-import math
 import os
 import time
 from pathlib import Path

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import torchflow
-from torchflow import fields, meshes
+from torchflow import meshes
 from torchflow.nn import Flow, MLPField, PotentialField
 from torchflow.nn.functional import block_diagonal, flow
 
