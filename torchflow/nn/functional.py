@@ -27,9 +27,10 @@ from ..operators import CovariantDerivative, csr_tensor
 BATCH_MODES = ("auto", "block", "loop")
 
 # batch="auto" solves a batch as one block-diagonal system up to this many vertices in
-# all (bench_training: block is faster for small meshes, where per-solve overheads and
-# host syncs dominate, and no faster once the meshes are large).
-BLOCK_MAX_VERTICES = 50_000
+# all. bench_training (benchmarks/RESULTS.md): block took 0.35-0.54x the loop's step time
+# on meshes of 128-162 vertices and 0.51-1.28x on 10k-40k vertices, for 1.4-1.9x the
+# memory (3.8 GB for 16 meshes, 404k vertices, float64): the bound keeps memory in check.
+BLOCK_MAX_VERTICES = 200_000
 
 
 def check_grid(t=None, n=None, times=None):
