@@ -10,8 +10,9 @@ distance to fixed random targets, then ``loss.backward()``. Both batch modes of
 :func:`torchflow.nn.functional.flow`: ``loop`` (one solve per mesh) and ``block`` (one
 block-diagonal solve for the batch).
 
-Measurement: every (dtype, B, mode) runs in a fresh subprocess with the default torch
-threads. Time: the median over ``--repeats`` steps after one untimed step, forward
+Measurement: every (dtype, B, mode) runs in a fresh subprocess with ``--threads`` torch
+threads (default 1: on a shared 2-core machine a second thread made small problems up to
+10× slower). Time: the median over ``--repeats`` steps after one untimed step, forward
 (MLP, D_v, solve, loss) and backward separately. Memory: the resident set size during
 the untimed step above its value just before (sampled every millisecond, as in
 bench_autograd); on CUDA, ``torch.cuda.max_memory_allocated`` above the start.
@@ -19,7 +20,7 @@ bench_autograd); on CUDA, ``torch.cuda.max_memory_allocated`` above the start.
 Usage::
 
     python benchmarks/bench_training.py [--batches 1 4 16] [--dtypes float32 float64]
-                                        [--repeats 3] [--quick] [--out FILE.md]
+                                        [--repeats 3] [--threads 1] [--quick] [--out FILE.md]
 """
 import argparse
 import json
@@ -103,10 +104,10 @@ def worker(dtype_name, batch_size, mode, repeats, quick, device):
     }
 
 
-def run_configuration(dtype_name, batch_size, mode, repeats, quick, device):
+def run_configuration(dtype_name, batch_size, mode, repeats, quick, device, threads):
     command = [sys.executable, __file__, "--worker", dtype_name, str(batch_size), mode, str(repeats), str(int(quick)), device]
     # The repository root first, so the worker imports this checkout's torchflow.
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     done = subprocess.run(command, capture_output=True, text=True, env=env, check=False)
     if done.returncode != 0:
         raise RuntimeError(f"worker {dtype_name} B={batch_size} {mode} failed:\n{done.stderr[-3000:]}")
@@ -139,6 +140,7 @@ def main(argv=None):
     parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"], choices=sorted(DTYPES))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1, as bench_autograd)")
     parser.add_argument("--quick", action="store_true", help="a 162- and a 128-vertex mesh: seconds")
     parser.add_argument("--out", type=Path, help="also write the table to this markdown file")
     parser.add_argument("--worker", nargs=6, help=argparse.SUPPRESS)
@@ -156,7 +158,7 @@ def main(argv=None):
         for mode in (("loop",) if batch == 1 else ("loop", "block"))
     ]
     rows = [
-        run_configuration(dtype, batch, mode, args.repeats, args.quick, args.device)
+        run_configuration(dtype, batch, mode, args.repeats, args.quick, args.device, args.threads)
         for dtype, batch, mode in tqdm(configurations, desc="configurations")
     ]
     text = table(rows)

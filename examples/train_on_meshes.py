@@ -95,11 +95,15 @@ def main(argv=None):
     parser.add_argument("--epochs", type=int, default=30, help="passes over the training meshes (default 30)")
     parser.add_argument("--batch", type=int, default=3, help="meshes per step and process (default 3)")
     parser.add_argument("--lr", type=float, default=1e-2, help="Adam's learning rate (default 1e-2)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads per process (default 1: on meshes this small more threads only add "
+                             "overhead; 30 epochs took 34 s with 1 and ~30 s an epoch with 2 on a busy 2-core machine)")
     parser.add_argument("--out", type=Path, default=Path("examples/out"))
     parser.add_argument("--no-shared", action="store_true", help="leave out the shared meshes")
     parser.add_argument("--quick", action="store_true", help="6 small meshes, 12 epochs: seconds")
     args = parser.parse_args(argv)
     n_meshes, epochs = (6, 12) if args.quick else (args.meshes, args.epochs)
+    torch.set_num_threads(args.threads)
     rank, world_size = setup_distributed()
     main_process = rank == 0
 
