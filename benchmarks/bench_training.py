@@ -11,8 +11,8 @@ distance to fixed random targets, then ``loss.backward()``. Both batch modes of
 block-diagonal solve for the batch).
 
 Measurement: every (dtype, B, mode) runs in a fresh subprocess with ``--threads`` torch
-threads (default 1: on a shared 2-core machine a second thread made small problems up to
-10× slower). Time: the median over ``--repeats`` steps after one untimed step, forward
+threads (default 1: on a shared 2-core machine a second thread made a small training run
+15× slower). Time: the median over ``--repeats`` steps after one untimed step, forward
 (MLP, D_v, solve, loss) and backward separately. Memory: the resident set size during
 the untimed step above its value just before (sampled every millisecond, as in
 bench_autograd); on CUDA, ``torch.cuda.max_memory_allocated`` above the start.

@@ -11,6 +11,9 @@ from torchflow.nn.functional import block_diagonal, flow
 
 from helpers import DEVICES, random_tangent_field
 
+# Meshes of 30-162 vertices: threads only add overhead.
+pytestmark = pytest.mark.usefixtures("single_thread")
+
 
 def dense_flow(mesh, v, features, times):
     """exp(s D_v) features by torch.linalg.matrix_exp of the dense D_v (the independent reference)."""

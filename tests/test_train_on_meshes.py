@@ -2,6 +2,11 @@
 import importlib.util
 from pathlib import Path
 
+import pytest
+
+# The example sets one torch thread (its --threads); the fixture restores the suite's setting.
+pytestmark = pytest.mark.usefixtures("single_thread")
+
 
 def test_train_on_meshes_example_quick(tmp_path):
     path = Path(__file__).resolve().parents[1] / "examples" / "train_on_meshes.py"
