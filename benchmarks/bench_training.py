@@ -1,8 +1,9 @@
 """Time and memory of one training step on batches of meshes: forward and backward through the flow.
 
-Problem: a pool of four meshes of 10242–40000 vertices (icosphere(5), a 128 × 160
-torus, a 173 × 173 grid, a 200 × 200 torus), each scaled to r_M = 1; a batch of B
-meshes takes them in turn (B = 16: each four times). One step, as in
+Problem: a pool of meshes, each scaled to r_M = 1 (``--pool large``, the default: four
+of 10242–40000 vertices, icosphere(5), a 128 × 160 torus, a 173 × 173 grid, a 200 × 200
+torus; ``medium``: three of about 2600; ``small``: 162 and 128); a batch of B meshes
+takes them in turn (B = 16 of the large pool: each four times). One step, as in
 examples/train_on_meshes.py: an ``MLPField`` (hidden 32, 32; normalized fields) predicts
 every mesh's field, ``Flow(t=0.1, n=30)`` (0.1 r_M, the thesis's 300 samples per r_M)
 transports the positions, the loss is the mean over the batch of the mean squared
@@ -20,7 +21,8 @@ bench_autograd); on CUDA, ``torch.cuda.max_memory_allocated`` above the start.
 Usage::
 
     python benchmarks/bench_training.py [--batches 1 4 16] [--dtypes float32 float64]
-                                        [--repeats 3] [--threads 1] [--quick] [--out FILE.md]
+                                        [--pool large|medium|small] [--repeats 3] [--threads 1]
+                                        [--quick] [--out FILE.md]
 """
 import argparse
 import json
@@ -40,28 +42,31 @@ FLOW_TIME, N_TIMES = 0.1, 30
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
-def mesh_pool(quick, dtype, device):
+def mesh_pool(pool, dtype, device):
+    """The meshes a batch cycles through: ``small`` (162 and 128 vertices), ``medium`` (~2.6k), ``large`` (10k–40k)."""
     from torchflow import meshes
 
-    if quick:
-        pool = [meshes.icosphere(2), meshes.torus(major_sections=16, minor_sections=8)]
+    if pool == "small":
+        made = [meshes.icosphere(2), meshes.torus(major_sections=16, minor_sections=8)]
+    elif pool == "medium":
+        made = [meshes.icosphere(4), meshes.torus(major_sections=64, minor_sections=40), meshes.grid(50, 50)]
     else:
-        pool = [
+        made = [
             meshes.icosphere(5),
             meshes.torus(major_sections=160, minor_sections=128),
             meshes.grid(173, 173),
             meshes.torus(major_sections=200, minor_sections=200),
         ]
     # r_M = 1 for all, so one time grid (and one block system) serves the batch.
-    return [m.with_vertices(m.vertices / m.characteristic_length).to(dtype=dtype, device=device) for m in pool]
+    return [m.with_vertices(m.vertices / m.characteristic_length).to(dtype=dtype, device=device) for m in made]
 
 
-def worker(dtype_name, batch_size, mode, repeats, quick, device):
+def worker(dtype_name, batch_size, mode, repeats, pool, device):
     from torchflow.nn import Flow, MLPField
 
     dtype = DTYPES[dtype_name]
-    pool = mesh_pool(quick, dtype, device)
-    batch = [pool[i % len(pool)] for i in range(batch_size)]
+    made = mesh_pool(pool, dtype, device)
+    batch = [made[i % len(made)] for i in range(batch_size)]
     generator = torch.Generator().manual_seed(0)
     targets = [(m.vertices + 0.01 * torch.randn(m.vertices.shape, generator=generator, dtype=dtype).to(device)) for m in batch]
     torch.manual_seed(0)
@@ -104,8 +109,8 @@ def worker(dtype_name, batch_size, mode, repeats, quick, device):
     }
 
 
-def run_configuration(dtype_name, batch_size, mode, repeats, quick, device, threads):
-    command = [sys.executable, __file__, "--worker", dtype_name, str(batch_size), mode, str(repeats), str(int(quick)), device]
+def run_configuration(dtype_name, batch_size, mode, repeats, pool, device, threads):
+    command = [sys.executable, __file__, "--worker", dtype_name, str(batch_size), mode, str(repeats), pool, device]
     # The repository root first, so the worker imports this checkout's torchflow.
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     done = subprocess.run(command, capture_output=True, text=True, env=env, check=False)
@@ -141,14 +146,16 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1, as bench_autograd)")
-    parser.add_argument("--quick", action="store_true", help="a 162- and a 128-vertex mesh: seconds")
+    parser.add_argument("--pool", choices=("small", "medium", "large"), default="large", help="mesh sizes (default large)")
+    parser.add_argument("--quick", action="store_true", help="--pool small: a 162- and a 128-vertex mesh, seconds")
     parser.add_argument("--out", type=Path, help="also write the table to this markdown file")
     parser.add_argument("--worker", nargs=6, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
-        dtype_name, batch_size, mode, repeats, quick, device = args.worker
-        print(json.dumps(worker(dtype_name, int(batch_size), mode, int(repeats), bool(int(quick)), device)))
+        dtype_name, batch_size, mode, repeats, pool, device = args.worker
+        print(json.dumps(worker(dtype_name, int(batch_size), mode, int(repeats), pool, device)))
         return None
+    pool = "small" if args.quick else args.pool
     from tqdm import tqdm
 
     configurations = [
@@ -158,7 +165,7 @@ def main(argv=None):
         for mode in (("loop",) if batch == 1 else ("loop", "block"))
     ]
     rows = [
-        run_configuration(dtype, batch, mode, args.repeats, args.quick, args.device, args.threads)
+        run_configuration(dtype, batch, mode, args.repeats, pool, args.device, args.threads)
         for dtype, batch, mode in tqdm(configurations, desc="configurations")
     ]
     text = table(rows)

@@ -27,10 +27,11 @@ from ..operators import CovariantDerivative, csr_tensor
 BATCH_MODES = ("auto", "block", "loop")
 
 # batch="auto" solves a batch as one block-diagonal system up to this many vertices in
-# all. bench_training (benchmarks/RESULTS.md): block took 0.35-0.54x the loop's step time
-# on meshes of 128-162 vertices and 0.51-1.28x on 10k-40k vertices, for 1.4-1.9x the
-# memory (3.8 GB for 16 meshes, 404k vertices, float64): the bound keeps memory in check.
-BLOCK_MAX_VERTICES = 200_000
+# all. bench_training (benchmarks/RESULTS.md, one thread, forward + backward): block took
+# 0.24-0.54x the loop's time on batches of 4-16 meshes of 128-162 vertices (per-solve
+# overheads dominate there), 0.84-1.43x on meshes of ~2600 and 1.05-2.37x on 10k-40k,
+# with up to 1.84x the memory.
+BLOCK_MAX_VERTICES = 5_000
 
 
 def check_grid(t=None, n=None, times=None):
