@@ -59,6 +59,9 @@ class EdgeTopology:
     edge_start : (E,) long
         Position in ``halfedges_by_edge`` of each edge's first half-edge; its half-edges occupy
         ``edge_start[e] : edge_start[e] + edge_face_count[e]``.
+    halfedge_twin : (F, 3) long
+        The other half-edge ``3 * g + b`` of the same edge where the edge has exactly two
+        faces; -1 on boundary and non-manifold edges.
     """
 
     edges: torch.Tensor
@@ -67,6 +70,7 @@ class EdgeTopology:
     halfedge_forward: torch.Tensor
     halfedges_by_edge: torch.Tensor
     edge_start: torch.Tensor
+    halfedge_twin: torch.Tensor
 
     @property
     def n_edges(self) -> int:
@@ -116,18 +120,29 @@ def edge_topology(faces) -> EdgeTopology:
     heads = faces[:, [1, 2, 0]].reshape(-1)
     lower = torch.minimum(tails, heads)
     upper = torch.maximum(tails, heads)
-    # One integer key per undirected edge lets torch.unique sort and deduplicate in a single pass.
+    # One integer key per undirected edge: a single stable sort groups the half-edges by edge
+    # (ascending ids within an edge), and the edge table, counts and inverse follow from it.
     stride = int(faces.max()) + 1 if faces.numel() else 1
-    keys, halfedge_edge, counts = torch.unique(
-        lower * stride + upper, sorted=True, return_inverse=True, return_counts=True
-    )
+    keys, halfedges_by_edge = torch.sort(lower * stride + upper, stable=True)
+    is_first = torch.ones_like(keys, dtype=torch.bool)
+    is_first[1:] = keys[1:] != keys[:-1]
+    edge_start = is_first.nonzero().flatten()
+    edge_of_sorted = torch.cumsum(is_first, 0) - 1
+    edge_keys = keys.index_select(0, edge_start)
+    counts = torch.diff(edge_start, append=edge_start.new_tensor([keys.numel()]))
+    # The two half-edges of a two-face edge are neighbours in the sorted order.
+    twin_sorted = torch.where(is_first, halfedges_by_edge.roll(-1), halfedges_by_edge.roll(1))
+    twin_sorted = torch.where(counts.index_select(0, edge_of_sorted) == 2, twin_sorted, -1)
+    scattered = torch.empty((2, keys.numel()), dtype=torch.long, device=faces.device)
+    scattered.index_copy_(1, halfedges_by_edge, torch.stack([edge_of_sorted, twin_sorted]))
     return EdgeTopology(
-        edges=torch.stack([keys // stride, keys % stride], dim=1),
-        face_edges=halfedge_edge.reshape(-1, 3),
+        edges=torch.stack([edge_keys // stride, edge_keys % stride], dim=1),
+        face_edges=scattered[0].reshape(-1, 3),
         edge_face_count=counts,
         halfedge_forward=(tails < heads).reshape(-1, 3),
-        halfedges_by_edge=torch.argsort(halfedge_edge, stable=True),
-        edge_start=torch.cumsum(counts, 0) - counts,
+        halfedges_by_edge=halfedges_by_edge,
+        edge_start=edge_start,
+        halfedge_twin=scattered[1].reshape(-1, 3),
     )
 
 
@@ -151,8 +166,8 @@ def face_adjacency(faces, *, topology: Optional[EdgeTopology] = None) -> torch.T
     """
     topo = _topology(faces, topology)
     starts = topo.edge_start[topo.edge_face_count == 2]
-    first = topo.halfedges_by_edge[starts]
-    second = topo.halfedges_by_edge[starts + 1]
+    first = topo.halfedges_by_edge.index_select(0, starts)
+    second = topo.halfedges_by_edge.index_select(0, starts + 1)
     return torch.stack([first // 3, second // 3], dim=1)
 
 
@@ -370,6 +385,11 @@ def vertex_fan_count(faces, n_vertices: int, *, topology: Optional[EdgeTopology]
     around ``v`` in which consecutive faces share an edge that contains ``v``. A manifold vertex has
     one fan; a pinch (bow-tie) vertex has more. Unreferenced vertices have 0.
 
+    Where every edge has at most two faces that traverse it in opposite directions (every mesh
+    ``check_mesh`` accepts), the fans are the orbits of the rotation about each vertex and are
+    counted in torch (:func:`_rotation_fan_count`); elsewhere they are the components of the graph
+    of corners that share an edge (scipy).
+
     Parameters
     ----------
     faces : (F, 3) integer tensor
@@ -383,6 +403,54 @@ def vertex_fan_count(faces, n_vertices: int, *, topology: Optional[EdgeTopology]
     """
     faces = _as_faces(faces)
     topo = _topology(faces, topology)
+    if bool((topo.edge_face_count > 2).any()) or len(inconsistent_edges(faces, topology=topo)):
+        return _corner_graph_fan_count(faces, n_vertices, topo)
+    return _rotation_fan_count(faces, n_vertices, topo)
+
+
+def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology) -> torch.Tensor:
+    """Fans as orbits of the rotation about each vertex; needs manifold, consistently oriented edges.
+
+    Corner 3f + a sits at ``faces[f, a]`` and its outgoing half-edge is 3f + a. The rotation moves a
+    corner across its outgoing half-edge v -> w to the twin w -> v, whose head is the next corner
+    at v; a boundary half-edge has no twin and ends the orbit (an open fan). One walk per vertex,
+    from a corner that begins an open fan where there is one, covers all the vertex's corners
+    exactly when the vertex has one fan; the few vertices where it does not (pinch vertices) are
+    counted on the faces around them by :func:`_corner_graph_fan_count`.
+    """
+    twin = topo.halfedge_twin.reshape(-1)
+    corner = torch.arange(twin.numel(), device=faces.device)
+    has_twin = twin >= 0
+    successor = torch.where(has_twin, twin - twin % 3 + (twin % 3 + 1) % 3, -1)
+    # Corner a's incoming half-edge is (a + 2) % 3 of its face: no twin there begins an open fan.
+    begins = ~has_twin.view(-1, 3).roll(1, dims=1).reshape(-1)
+    vertex = faces.reshape(-1)
+    valence = torch.bincount(vertex, minlength=n_vertices)
+    preference = torch.where(begins, corner, corner + corner.numel())
+    start = torch.full((n_vertices,), 2 * corner.numel(), device=faces.device).scatter_reduce(
+        0, vertex, preference, reduce="amin"
+    )
+    walking = (valence > 0).nonzero().flatten()
+    first = start.index_select(0, walking) % corner.numel()
+    length = torch.ones_like(walking)
+    current = successor.index_select(0, first)
+    covered = torch.zeros_like(valence)
+    while walking.numel():
+        moving = (current >= 0) & (current != first)
+        covered.index_copy_(0, walking[~moving], length[~moving])
+        walking, first, length = walking[moving], first[moving], length[moving] + 1
+        current = successor.index_select(0, current[moving])
+    fans = (valence > 0).long()
+    pinched = ((covered != valence) & (valence > 0)).nonzero().flatten()
+    if pinched.numel():
+        around = torch.isin(faces, pinched).any(dim=1)
+        exact = _corner_graph_fan_count(faces[around], n_vertices, edge_topology(faces[around]))
+        fans.index_copy_(0, pinched, exact.index_select(0, pinched))
+    return fans
+
+
+def _corner_graph_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology) -> torch.Tensor:
+    """Fans as connected components of the corners that share an edge at their vertex (any mesh)."""
     n_corners = 3 * faces.shape[0]
     halfedge = torch.arange(n_corners, device=faces.device)
     # Corner 3f + a is the corner of face f at faces[f, a], the tail of half-edge 3f + a.
