@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._files import atomic_path
 from .expm import expm_multiply
 from .operators import CovariantDerivative
 
@@ -98,18 +99,23 @@ class Flowlines:
         return (self.distance_to_surface() > threshold).any(0)
 
     def save(self, path):
-        """Write ``.npz`` (points, times, vertices, faces, field), or ``.ply``/``.obj`` polylines."""
+        """Write ``.npz`` (points, times, vertices, faces, field), or ``.ply``/``.obj``/``.vtk`` polylines.
+
+        The file is written under a temporary name in the same folder and renamed into
+        place: a failed write leaves no partial file.
+        """
         path = Path(path)
         suffix = path.suffix.lower()
         if suffix == ".npz":
-            np.savez_compressed(
-                path,
-                points=self.points.detach().cpu().numpy(),
-                times=self.times.detach().cpu().numpy(),
-                vertices=self.mesh.vertices.detach().cpu().numpy(),
-                faces=self.mesh.faces.cpu().numpy(),
-                field=self.field.detach().cpu().numpy(),
-            )
+            with atomic_path(path) as temporary:
+                np.savez_compressed(
+                    temporary,
+                    points=self.points.detach().cpu().numpy(),
+                    times=self.times.detach().cpu().numpy(),
+                    vertices=self.mesh.vertices.detach().cpu().numpy(),
+                    faces=self.mesh.faces.cpu().numpy(),
+                    field=self.field.detach().cpu().numpy(),
+                )
         elif suffix in (".ply", ".obj", ".vtk"):
             from .viz.export import save_polylines
 

@@ -4,7 +4,8 @@ Everything is written by hand with numpy: no VTK or trimesh is needed. Flowline
 samples are numbered line by line: sample i of line s is point ``s * n + i``
 (0-based), so each line's points are contiguous. PLY stores positions as float32,
 VTK as double. Non-finite samples are written as they are ("nan"); drop those
-lines first if a reader objects.
+lines first if a reader objects. Every file is written under a temporary name in the
+same folder and renamed into place, so a failed write leaves nothing half-written.
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._files import atomic_open
 from .render import _colormap, _face_colors, _to_numpy, as_points, color_limits, to_index_array
 
 
@@ -27,7 +29,7 @@ def _write_ply(path, elements, binary):
         header.append(f"element {name} {count}")
         header.extend(properties)
     header.append("end_header")
-    with open(path, "wb") as handle:
+    with atomic_open(path, "wb") as handle:
         handle.write(("\n".join(header) + "\n").encode("ascii"))
         for _, _, data, _ in elements:
             if binary:
@@ -80,7 +82,7 @@ def save_polylines(path, points, *, binary=False):
         ], binary)
     elif suffix == ".obj":
         indices = 1 + np.arange(n * count).reshape(count, n)
-        with open(path, "w", encoding="ascii") as handle:
+        with atomic_open(path, "w", encoding="ascii") as handle:
             handle.write(f"# torchflow flowlines: {count} lines of {n} samples\n")
             np.savetxt(handle, positions, fmt="v %.9g %.9g %.9g")
             np.savetxt(handle, indices, fmt="l" + " %d" * n)
@@ -118,7 +120,7 @@ def save_vtk_polydata(path, points, *, times=None):
         times = own_times if own_times is not None else np.arange(samples.shape[0], dtype=np.float64)
     positions, n, count = _line_major(samples)
     connectivity = np.column_stack([np.full(count, n), np.arange(n * count).reshape(count, n)])
-    with open(path, "w", encoding="ascii") as handle:
+    with atomic_open(path, "w", encoding="ascii") as handle:
         handle.write("# vtk DataFile Version 3.0\ntorchflow flowlines\nASCII\nDATASET POLYDATA\n")
         handle.write(f"POINTS {n * count} double\n")
         np.savetxt(handle, positions, fmt="%.17g")

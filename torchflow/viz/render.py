@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._files import atomic_path
 from .cameras import Camera, default_views, fit_camera
 
 logger = logging.getLogger("torchflow.viz")
@@ -384,7 +385,8 @@ def render(mesh, flowlines=None, face_values=None, *, path=None, camera=None, si
         colours the colour map is lightened by 30% (the colour bar too), so the
         black lines stay visible on its dark end.
     path : str or Path, optional
-        Also write the image there as PNG (parent folders are created).
+        Also write the image there as PNG (parent folders are created; written under a
+        temporary name and renamed, so a failed write leaves no partial file).
     camera : str, (3,) array_like, Camera or sequence of them, optional
         A named view (see :data:`torchflow.viz.cameras.VIEWS`), a direction from
         the object towards the eye, or a ready :class:`Camera`; a sequence gives
@@ -506,4 +508,5 @@ def _write_png(path, image):
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    imsave(path, np.asarray(image), format="png")
+    with atomic_path(path) as temporary:
+        imsave(temporary, np.asarray(image), format="png")

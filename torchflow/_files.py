@@ -1,0 +1,37 @@
+"""Files written complete or not at all: a temporary name in the same folder, then a rename.
+
+``os.replace`` within one folder is atomic on POSIX and Windows, so a reader sees the old
+file or the finished new one, and a failure half-way (disk full, an exception in the
+writer, Ctrl-C) leaves neither a truncated file nor the temporary one behind.
+"""
+import contextlib
+import os
+import secrets
+from pathlib import Path
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """Yield a temporary path next to ``path`` (same suffix); rename it to ``path`` on success.
+
+    The writer may open the temporary path itself (numpy, matplotlib). On any exception
+    the temporary file is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
+    temporary = path.with_name(f".{path.name}.{secrets.token_hex(4)}.part{path.suffix}")
+    # Created with the mode a plain open() gives (0o666 less the umask), unlike mkstemp's 0o600.
+    os.close(os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+    try:
+        yield Path(temporary)
+        os.replace(temporary, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(temporary)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_open(path, mode="w", **kwargs):
+    """``open`` for writing through :func:`atomic_path`: the file appears only when closed complete."""
+    with atomic_path(path) as temporary, open(temporary, mode, **kwargs) as handle:
+        yield handle
