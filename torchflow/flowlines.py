@@ -29,6 +29,7 @@ import torch
 
 from ._files import atomic_path
 from .expm import expm_multiply
+from .expm.memory import check_solve_memory
 from .operators import CovariantDerivative
 
 #: Samples per flowline per unit of t / r_M (thesis ch. 5: n r_M / t ≈ 300 is ample).
@@ -145,7 +146,7 @@ def closest_points(mesh, points, *, progress=False, chunk=20000):
     return closest, distances
 
 
-def _sample_times(mesh, t, n, times):
+def _sample_times(mesh, t, n, times, method, options):
     if times is not None:
         if t is not None or n is not None:
             raise ValueError("give either t (and optionally n) or times, not both")
@@ -161,6 +162,8 @@ def _sample_times(mesh, t, n, times):
     n = default_sample_count(mesh, t) if n is None else int(n)
     if n < 2:
         raise ValueError(f"n must be at least 2 (the start and the end), got {n}")
+    # Before the grid itself: n = 1e11 must be refused, not allocated.
+    check_solve_memory(mesh.n_vertices, 3, n, mesh.dtype, mesh.device, method=method, options=options)
     return torch.linspace(0.0, t, n, dtype=mesh.dtype, device=mesh.device)
 
 
@@ -215,8 +218,16 @@ def flowlines(
     -------
     Flowlines
         ``.points`` has shape (n, |V|, 3).
+
+    Raises
+    ------
+    ValueError
+        t not finite, n below 2, t together with times.
+    SolveMemoryError
+        (a MemoryError) the samples and the solver's basis would not fit in the memory
+        available; raised before anything is allocated.
     """
-    sample_times = _sample_times(mesh, t, n, times)
+    sample_times = _sample_times(mesh, t, n, times, method, options)
     build = CovariantDerivative.of(mesh) if operator is None else operator
     D = build(v, strict=strict)
     points, info = expm_multiply(D, mesh.vertices, sample_times, method=method, tol=tol, return_info=True, **options)

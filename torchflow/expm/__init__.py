@@ -59,6 +59,7 @@ from .adjoint import ADJOINTS, differentiable_solve, requires_grad
 from .dense import MAX_DENSE_SIZE, expm_multiply_dense
 from .info import ExpmInfo
 from .krylov import expm_multiply_krylov
+from .memory import SolveMemoryError, check_solve_memory
 from .ode import expm_multiply_ode
 from .taylor import expm_multiply_taylor
 from .workspace import release_workspace
@@ -129,6 +130,10 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
 
     Raises
     ------
+    SolveMemoryError
+        (a MemoryError) The output and the method's working blocks would not fit in the
+        memory available (:func:`torchflow.expm.memory.check_solve_memory`); nothing was
+        allocated.
     ValueError
         Unknown method or adjoint; ``adjoint="chebyshev"`` with a matrix-free A;
         non-square A; B not (n,) / (n, k); t not scalar/1-D or not strictly monotone;
@@ -141,6 +146,8 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
     if adjoint not in ADJOINTS:
         raise ValueError(f"unknown adjoint {adjoint!r}; choose one of {ADJOINTS}")
     problem = make_problem(A, B, t)
+    check_solve_memory(problem.operator.n, problem.B.shape[1], len(problem.times), problem.dtype, problem.B.device,
+                       method=method, options=options)
     if adjoint == "chebyshev" and problem.operator.kind == "operator":
         raise ValueError(
             "adjoint='chebyshev' needs the entries of A (a sparse or dense tensor) to bound its field "
@@ -160,7 +167,8 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
             f"expm_multiply ({method}, {str(problem.dtype).replace('torch.', '')}): the result has NaN or inf "
             "entries or no finite error estimate: exp(tA)B overflowed (|A| is large and its flow grows; "
             "on meshes, slivers or folds). "
-            "Use float64, shorter times, or repair the mesh.",
+            + ("Use float64, shorter times, or repair the mesh." if problem.dtype == torch.float32
+               else "Use shorter times or repair the mesh."),
             ExpmOverflowWarning,
             stacklevel=2,
         )
@@ -172,4 +180,7 @@ class ExpmOverflowWarning(RuntimeWarning):
     """exp(tA)B overflowed: the result holds NaN or inf entries."""
 
 
-__all__ = ["METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "ExpmOverflowWarning", "expm_multiply", "release_workspace"]
+__all__ = [
+    "METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "ExpmOverflowWarning", "SolveMemoryError", "expm_multiply",
+    "release_workspace",
+]

@@ -7,6 +7,7 @@ that no method ever integrates through a requested time twice or starts anywhere
 at the known value X(0) = B.
 """
 import math
+import numbers
 from dataclasses import dataclass
 from typing import List, Optional
 
@@ -199,9 +200,13 @@ def _check_finite(name, values):
 
 def _time_grid(t, dtype, device):
     """Return (times as Python floats, scalar flag) after checking type, shape and order."""
-    if isinstance(t, bool):
-        raise TypeError("t must be a float or a 1-D sequence/tensor of times, got bool")
-    if isinstance(t, (int, float)):
+    if isinstance(t, (bool, str, bytes)):
+        raise TypeError(f"t must be a float or a 1-D sequence/tensor of times, got {type(t).__name__} {t!r}")
+    if getattr(t, "ndim", None) == 0 and not isinstance(t, torch.Tensor):
+        t = t.item()  # a 0-d numpy array is a scalar time
+    if isinstance(t, numbers.Real):
+        if not math.isfinite(float(t)):
+            raise ValueError(f"t must be finite, got {t}")
         return [float(t)], True
     if isinstance(t, torch.Tensor):
         if t.dtype.is_complex or not t.dtype.is_floating_point:
@@ -215,8 +220,10 @@ def _time_grid(t, dtype, device):
         scalar = t.ndim == 0
         times = t.detach().reshape(-1).to("cpu", torch.float64).tolist()
     else:
+        if getattr(t, "ndim", 1) > 1:
+            raise ValueError(f"t must be a scalar or 1-D, got shape {tuple(t.shape)}")
         try:
-            times = [float(x) for x in t]
+            times = [_time_value(x) for x in t]
         except (TypeError, ValueError) as error:
             raise TypeError(f"t must be a float or a 1-D sequence/tensor of floats ({error})") from None
         scalar = False
@@ -226,6 +233,15 @@ def _time_grid(t, dtype, device):
     if not (all(s > 0 for s in steps) or all(s < 0 for s in steps)):
         raise ValueError("t must be strictly monotone (increasing or decreasing, no repeated times)")
     return times, scalar
+
+
+def _time_value(x):
+    """One entry of a sequence of times as a float (no strings: "01" is not the times 0, 1)."""
+    if isinstance(x, torch.Tensor) and x.ndim == 0 and x.dtype.is_floating_point:
+        return float(x)
+    if isinstance(x, (bool, str, bytes)) or not isinstance(x, numbers.Real):
+        raise TypeError(f"every time must be a real number, got {type(x).__name__} {x!r}")
+    return float(x)
 
 
 def _sweeps(times):
