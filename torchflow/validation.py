@@ -167,6 +167,40 @@ def _edge_names(topo: topology.EdgeTopology, edge_ids: torch.Tensor, what: str) 
     return _listing(names, len(edge_ids))
 
 
+#: Headroom kept from the dtype's limits by the squares of areas and of squared edge lengths.
+_RANGE_MARGIN = 10.0
+
+
+def _dtype_range_problem(dtype, faces, face_cross, vertices) -> Optional[str]:
+    """Areas or squared edge lengths whose squares overflow or underflow in the mesh's dtype.
+
+    The checks above run in float64; the operators do not, and they form squares of areas
+    and of squared lengths (norms of cross products, cotangent weights). A float32 mesh
+    at scale 1e12 gets inf or NaN there, one at scale 1e-12 zeros, deep inside the first
+    operator; scales 1e-8 to 1e8 (areas 1e-18 to 1e16) work.
+    """
+    limits = torch.finfo(dtype)
+    area = 0.5 * torch.linalg.vector_norm(face_cross, dim=1)
+    corners = vertices.detach().double()[faces]
+    squared_edges = (corners - corners[:, [1, 2, 0]]).square().sum(2)
+    largest = max(float(area.max()), float(squared_edges.max()))
+    positive = area[area > 0]
+    smallest = float(positive.min()) if len(positive) else math.inf
+    name = str(dtype).replace("torch.", "")
+    hint = "rescale the vertices (e.g. to unit size)" + (" or use float64" if dtype != torch.float64 else "")
+    if not largest**2 * _RANGE_MARGIN < limits.max:
+        return (
+            f"the mesh is too large for {name}: face areas and squared edge lengths reach {largest:.3g}, and "
+            f"their squares overflow {name} (largest {limits.max:.3g}) inside the operators — {hint}"
+        )
+    if not smallest**2 > limits.tiny * _RANGE_MARGIN:
+        return (
+            f"the mesh is too small for {name}: the smallest face area is {smallest:.3g}, and its square "
+            f"underflows {name} (smallest normal {limits.tiny:.3g}) inside the operators — {hint}"
+        )
+    return None
+
+
 def _zero_area_problem(zero_area: torch.Tensor, threshold: float) -> Optional[str]:
     ids = zero_area.nonzero().flatten()
     if len(ids) == 0:
@@ -219,7 +253,9 @@ def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9)
     MeshError
         Naming each problem, its count and the first few offending indices, checked in stages
         (each stage needs the previous one to pass): shapes, dtypes, empty mesh; then non-finite
-        positions, indices out of [0, V), faces repeating an index; then zero-area faces
+        positions, indices out of [0, V), faces repeating an index; then areas or squared edge
+        lengths whose squares overflow or underflow the vertices' dtype (float32: areas
+        outside about 1e-18 to 1e18; rescale or use float64); then zero-area faces
         (area <= 1e-12 * bbox_diag^2), edges with more than two faces, neighbouring faces that
         traverse their shared edge in the same direction. With ``strict``, also the warnings below.
 
@@ -254,6 +290,8 @@ def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9)
     _raise_if_any(problems)
 
     face_cross = _face_cross(vertices, faces)
+    range_problem = _dtype_range_problem(vertices.dtype, faces, face_cross, vertices)
+    _raise_if_any([range_problem] if range_problem else [])
     zero_area, threshold = _zero_area_mask(face_cross, repeated, _bbox_diag(vertices, faces))
     topo = topology.edge_topology(faces)
     nonmanifold = topology.nonmanifold_edges(faces, topology=topo)

@@ -5,6 +5,8 @@ vectors, sampling a function at the centroids), the face-wise norm and the thesi
 normalization (eq. 5.3): v / β with β = (1/A_M) Σ_f |v_f| A_F(f), so the area-weighted
 mean norm becomes 1.
 """
+import math
+
 import torch
 
 from ..operators import grad
@@ -63,7 +65,7 @@ def norm(mesh, v):
     return torch.linalg.vector_norm(v, dim=1)
 
 
-def normalize(mesh, v, *, faces=None):
+def normalize(mesh, v, *, faces=None, reference=None):
     """Scale v so that its area-weighted mean norm is 1; returns ``(v / β, β)``.
 
     Parameters
@@ -72,14 +74,43 @@ def normalize(mesh, v, *, faces=None):
     faces : (|F|,) bool tensor, optional
         Normalize on a region only: β is the mean over those faces (the locality
         experiment normalizes v_in and v_out each on its own region).
+    reference : float, optional
+        The size of what v was computed from, for the rounding check below: for a
+        gradient of f, max|f| / mean edge length. Default: v's own mean norm.
 
     Returns
     -------
     (|F|, 3) tensor, and β as a 0-d tensor (differentiable).
+
+    Raises
+    ------
+    ValueError
+        v has NaN or inf values, or its tangential part is zero or rounding noise (mean
+        norm ≤ 1000 ε · max(β, reference)): a field normal to the surface or a gradient
+        of a constant would otherwise be blown up to unit size and flowed.
     """
     _check_face_vectors(mesh, v)
     weights = mesh.face_areas if faces is None else mesh.face_areas * faces.to(mesh.dtype)
     beta = (norm(mesh, v) * weights).sum() / weights.sum()
-    if not bool(beta > 0):
-        raise ValueError("cannot normalize a zero field (its mean norm is 0)")
+    _refuse_rounding_noise(mesh, v, weights, float(beta), reference)
     return v / beta, beta
+
+
+#: A tangential part within this many machine epsilons of the field's size is noise.
+ROUNDING_FACTOR = 1000.0
+
+
+def _refuse_rounding_noise(mesh, v, weights, beta, reference):
+    if not math.isfinite(beta):
+        raise ValueError("cannot normalize v: it has NaN or inf values")
+    if beta == 0:
+        raise ValueError("cannot normalize a zero field (its mean norm is 0)")
+    tangential = float((norm(mesh, project(mesh, v.detach())) * weights.detach()).sum() / weights.detach().sum())
+    size = max(beta, 0.0 if reference is None else float(reference))
+    noise = ROUNDING_FACTOR * torch.finfo(v.dtype).eps * size
+    if not tangential > noise:
+        raise ValueError(
+            f"cannot normalize v: its tangential part (mean norm {tangential:.3g}) is below rounding "
+            f"({noise:.3g}, 1000 eps of its size {size:.3g}): the field is normal to the surface or "
+            "numerically zero, and has nothing to flow along"
+        )
