@@ -68,15 +68,19 @@ def test_load_round_trip_through_files(tmp_path, suffix):
     assert loaded.euler_characteristic == 0 and loaded.genus == 1
 
 
-def test_load_stl_keeps_one_vertex_per_corner(tmp_path):
+def test_load_stl_merges_coincident_corners(tmp_path):
+    """STL stores 3 corners per triangle; loading must restore the shared vertices."""
     mesh = meshes.icosphere(1)
     path = tmp_path / "sphere.stl"
     mesh.to_trimesh().export(path)
-    loaded = TriMesh.load(path, validate=False)
-    assert loaded.n_faces == mesh.n_faces
-    assert loaded.n_vertices in (mesh.n_vertices, 3 * mesh.n_faces)
-    merged, report = loaded.repair(merge_duplicates=True)
-    assert merged.n_vertices == mesh.n_vertices and merged.is_closed, str(report)
+    assert len(trimesh.load(path, process=False).vertices) == 3 * mesh.n_faces
+    loaded = TriMesh.load(path)
+    assert loaded.n_faces == mesh.n_faces and loaded.n_vertices == mesh.n_vertices
+    assert loaded.is_closed and loaded.n_components == 1 and loaded.genus == 0
+    assert loaded.load_notes == (f"STL has no shared vertices: merged its {3 * mesh.n_faces} triangle corners into {mesh.n_vertices} vertices",)
+    obj = tmp_path / "sphere.obj"
+    mesh.to_trimesh().export(obj)
+    assert TriMesh.load(obj).load_notes == ()
 
 
 def test_load_keeps_unreferenced_vertices():

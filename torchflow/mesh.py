@@ -45,6 +45,38 @@ def _as_face_tensor(faces, device):
     return faces.to(device=device, dtype=torch.long)
 
 
+def _available_device(device):
+    """``device`` as a torch.device, or a ValueError naming why this torch cannot use it."""
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as error:
+        raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda:0', got {device!r} ({error})") from None
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ValueError(f"device {str(device)!r} asked for, but this torch has no CUDA device "
+                             "(torch.cuda.is_available() is False): use device='cpu'")
+        if device.index is not None and device.index >= count:
+            raise ValueError(f"device {str(device)!r} asked for, but only {count} CUDA device(s) exist")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError("device 'mps' asked for, but MPS is not available here: use device='cpu'")
+    return device
+
+
+def _read_stl(path):
+    """STL triangles with coincident corners merged: (vertices, faces, notes)."""
+    import trimesh
+
+    loaded = trimesh.load(str(path), process=False, force="mesh")
+    corners = len(loaded.vertices)
+    loaded.merge_vertices(merge_tex=True, merge_norm=True)
+    vertices, faces = np.asarray(loaded.vertices), np.asarray(loaded.faces)
+    notes = ()
+    if len(vertices) < corners:
+        notes = (f"STL has no shared vertices: merged its {corners} triangle corners into {len(vertices)} vertices",)
+    return vertices, faces, notes
+
+
 class TriMesh:
     """A triangle mesh with cached geometry.
 
@@ -71,9 +103,14 @@ class TriMesh:
     ``repair(remove_unreferenced=True)`` drops them explicitly.
     """
 
+    #: What loading changed, in plain words (STL corners merged); see :meth:`load`.
+    load_notes = ()
+
     def __init__(self, vertices, faces, *, validate=True, dtype=None, device=None):
         if dtype is not None and dtype not in _FLOAT_DTYPES:
             raise MeshError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        if device is not None:
+            device = _available_device(device)
         self.vertices = _as_vertex_tensor(vertices, dtype, device)
         self.faces = _as_face_tensor(faces, self.vertices.device)
         #: Operators precomputed for this mesh (e.g. the D_v pattern), keyed by name.
@@ -86,30 +123,48 @@ class TriMesh:
     def load(cls, path, *, validate=True, dtype=torch.float64, device=None):
         """Read an OBJ, OFF, PLY or STL file through trimesh.
 
-        Vertices are neither merged, dropped nor reordered: OBJ and OFF files are
-        parsed here (trimesh would drop unreferenced vertices even with
-        ``process=False``); PLY and STL go through ``trimesh.load(process=False)``.
-        STL stores each triangle's corners separately, so an STL mesh has 3|F|
-        vertices until ``repair(merge_duplicates=True)``.
+        OBJ, OFF and PLY vertices are kept exactly as written (never merged, dropped
+        or reordered): OBJ and OFF files are parsed here (trimesh would drop
+        unreferenced vertices even with ``process=False``), PLY goes through
+        ``trimesh.load(process=False)``. STL has no connectivity (each triangle stores
+        its own three corners), so its coincident corners are merged into shared
+        vertices by trimesh; ``mesh.load_notes`` says how many (plain-words strings,
+        empty for the other formats).
+
+        Raises
+        ------
+        FileNotFoundError, IsADirectoryError
+            No file at ``path``.
+        MeshError
+            Unsupported suffix, no triangles, a face with fewer than 3 corners, an index
+            out of range (named as the file writes it, with its line), or a mesh that
+            fails :func:`~torchflow.validation.check_mesh`.
         """
         path = Path(path)
+        if path.is_dir():
+            raise IsADirectoryError(f"{path} is a folder, not a mesh file")
         if not path.is_file():
             raise FileNotFoundError(f"mesh file not found: {path}")
         suffix = path.suffix.lower()
+        notes = ()
         if suffix == ".obj":
             vertices, faces = _read_obj(path)
         elif suffix == ".off":
             vertices, faces = _read_off(path)
-        elif suffix in (".ply", ".stl"):
+        elif suffix == ".ply":
             import trimesh
 
             loaded = trimesh.load(str(path), process=False, force="mesh")
             vertices, faces = np.asarray(loaded.vertices), np.asarray(loaded.faces)
+        elif suffix == ".stl":
+            vertices, faces, notes = _read_stl(path)
         else:
             raise MeshError(f"unsupported mesh format {suffix!r} (use .obj, .off, .ply or .stl): {path}")
         if len(faces) == 0:
             raise MeshError(f"no triangles in {path}")
-        return cls(vertices, faces, validate=validate, dtype=dtype, device=device)
+        mesh = cls(vertices, faces, validate=validate, dtype=dtype, device=device)
+        mesh.load_notes = notes
+        return mesh
 
     @classmethod
     def from_trimesh(cls, mesh, *, validate=True, dtype=torch.float64, device=None):
@@ -302,7 +357,7 @@ class TriMesh:
 
 
 def _read_obj(path):
-    vertices, faces = [], []
+    vertices, faces, written, face_lines = [], [], [], []
     with open(path, encoding="utf-8", errors="replace") as handle:
         for line_number, line in enumerate(handle, 1):
             parts = line.split()
@@ -313,29 +368,64 @@ def _read_obj(path):
             elif parts[0] == "f":
                 corners = [int(p.split("/")[0]) for p in parts[1:]]
                 if len(corners) < 3:
-                    raise MeshError(f"{path}:{line_number}: a face needs at least 3 corners")
+                    raise MeshError(f"{path}:{line_number}: a face needs at least 3 corners, got {len(corners)}")
                 # OBJ indices are 1-based, negative ones count back from the last vertex read.
-                corners = [c - 1 if c > 0 else len(vertices) + c for c in corners]
-                faces.extend([corners[0], corners[i], corners[i + 1]] for i in range(1, len(corners) - 1))
-    return np.asarray(vertices, dtype=np.float64).reshape(-1, 3), np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+                # 0 is never valid; -1 keeps it out of range for the check below.
+                converted = [c - 1 if c > 0 else len(vertices) + c if c < 0 else -1 for c in corners]
+                for i in range(1, len(corners) - 1):
+                    faces.append([converted[0], converted[i], converted[i + 1]])
+                    written.append([corners[0], corners[i], corners[i + 1]])
+                    face_lines.append(line_number)
+    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    _check_file_indices(path, faces, written, face_lines, len(vertices), "OBJ indices are 1-based; negative ones count back from the last vertex read")
+    return vertices, faces
 
 
 def _read_off(path):
     with open(path, encoding="utf-8", errors="replace") as handle:
-        tokens = [line.split("#")[0].split() for line in handle]
-    tokens = [t for t in tokens if t]
-    header = tokens[0]
+        rows = [(number, line.split("#")[0].split()) for number, line in enumerate(handle, 1)]
+    rows = [(number, tokens) for number, tokens in rows if tokens]
+    if not rows:
+        raise MeshError(f"{path}: empty file, not an OFF mesh")
+    header = rows[0][1]
     if not header[0].endswith("OFF"):
         raise MeshError(f"{path}: not an OFF file (header {header[0]!r})")
-    counts = header[1:] if len(header) > 1 else tokens.pop(1)
-    n_vertices, n_faces = int(counts[0]), int(counts[1])
-    body = tokens[1:]
+    if len(header) > 1:
+        counts, body = header[1:], rows[1:]
+    elif len(rows) > 1:
+        counts, body = rows[1][1], rows[2:]
+    else:
+        raise MeshError(f"{path}: the OFF header has no vertex and face counts")
+    try:
+        n_vertices, n_faces = int(counts[0]), int(counts[1])
+    except (IndexError, ValueError):
+        raise MeshError(f"{path}: the OFF counts line must start with the vertex and face counts, got {' '.join(counts)!r}") from None
     if len(body) < n_vertices + n_faces:
         raise MeshError(f"{path}: header announces {n_vertices} vertices and {n_faces} faces, file is shorter")
-    vertices = np.asarray([[float(x) for x in row[:3]] for row in body[:n_vertices]], dtype=np.float64)
-    faces = []
-    for row in body[n_vertices : n_vertices + n_faces]:
+    vertices = np.asarray([[float(x) for x in row[:3]] for _, row in body[:n_vertices]], dtype=np.float64)
+    faces, written, face_lines = [], [], []
+    for line_number, row in body[n_vertices : n_vertices + n_faces]:
         k = int(row[0])
         corners = [int(x) for x in row[1 : 1 + k]]
-        faces.extend([corners[0], corners[i], corners[i + 1]] for i in range(1, k - 1))
-    return vertices.reshape(-1, 3), np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        if k < 3 or len(corners) < k:
+            raise MeshError(f"{path}:{line_number}: a face needs at least 3 corners, got {min(k, len(corners))}")
+        for i in range(1, k - 1):
+            faces.append([corners[0], corners[i], corners[i + 1]])
+            face_lines.append(line_number)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    _check_file_indices(path, faces, faces, face_lines, n_vertices, "OFF indices run from 0 to |V| - 1")
+    return vertices.reshape(-1, 3), faces
+
+
+def _check_file_indices(path, faces, written, face_lines, n_vertices, convention):
+    """Name an out-of-range corner as the file writes it (OBJ: 1-based or relative), with its line."""
+    outside = (faces < 0) | (faces >= n_vertices)
+    if not outside.any():
+        return
+    bad = np.flatnonzero(outside.any(axis=1))
+    face, corner = bad[0], int(np.argmax(outside[bad[0]]))
+    raise MeshError(
+        f"{path}:{face_lines[face]}: vertex index {written[face][corner]} is out of range: the file has "
+        f"{n_vertices} vertices ({convention}); {len(bad)} triangle(s) affected"
+    )
