@@ -88,14 +88,15 @@ def test_errors_are_one_line_with_status_2(tmp_path, capsys, command, content, m
     assert message in err
 
 
-def test_bad_options_exit_with_usage(capsys):
+def test_bad_options_exit_2_in_one_line(capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["demo", "--method", "euler"])
     assert exit_info.value.code == 2
     assert "invalid choice: 'euler'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["demo", "--n", "0"])
-    assert "must be positive" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "must be at least 2" in err and len(err.strip().splitlines()) == 1
 
 
 def test_every_command_has_help(capsys):

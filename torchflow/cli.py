@@ -1,10 +1,17 @@
 """The ``torchflow`` command line: ``demo``, ``flow MESH`` and ``info MESH``.
 
-Every command prints a short summary on stdout, shows progress on stderr, and on a
-missing, unreadable or broken mesh or a bad option prints one line on stderr and exits
-with status 2 (no traceback).
+Every command prints a short summary on stdout (warnings included, in plain words) and
+shows progress on stderr. A bad option, a missing, unreadable or broken mesh or field, an
+output path that cannot be written, or a solve that would not fit in memory prints one
+line on stderr and exits with status 2 (no traceback); all of these are checked before
+the mesh is loaded where they can be. When every flowline escaped (NaN or beyond the
+field's speed bound) nothing is written and the status is 1. Files are written under a
+temporary name in their folder and renamed into place, so a failure leaves none behind.
 """
 import argparse
+import contextlib
+import math
+import os
 import sys
 import time
 import warnings
@@ -16,10 +23,25 @@ import torch
 FIELDS = ("lb", "grad-z", "rot-z")
 METHODS = ("krylov", "taylor", "ode")
 VIEWS = ("iso", "front", "back", "side", "top", "bottom")
+PICTURE_SUFFIXES = (".png",)
+FLOWLINE_SUFFIXES = (".npz", ".ply", ".obj", ".vtk")
+#: icosphere(9) has 2621442 vertices; 10 would have 10.5 million and a basis of 32 GB.
+MAX_SUBDIVISIONS = 9
+#: The default --max-memory in GB: a larger solve is refused unless asked for.
+DEFAULT_MAX_MEMORY_GB = 4.0
+#: Status when the command ran but no flowline came out usable.
+NO_FLOWLINES_STATUS = 1
 
 
 class CommandError(Exception):
     """A problem to report in one line, with exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors in one line (the usage is one ``--help`` away)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _stages(names, quiet):
@@ -41,7 +63,7 @@ def _load_mesh(path):
 
     try:
         return TriMesh.load(path)
-    except FileNotFoundError as error:
+    except (FileNotFoundError, IsADirectoryError) as error:
         raise CommandError(str(error)) from None
     except MeshError as error:
         raise CommandError(f"{path}: {error}") from None
@@ -49,96 +71,234 @@ def _load_mesh(path):
         raise CommandError(f"cannot read {path}: {error}") from None
 
 
-def _make_field(mesh, name, seed, k):
-    from . import fields
+def _check_output(option, path, suffixes, inputs):
+    """Refuse an output path that cannot or must not be written, before any work is done."""
+    if path.is_dir():
+        raise CommandError(f"{option} {path} is a folder; give a file name, e.g. {path / ('flowlines' + suffixes[0])}")
+    if path.suffix.lower() not in suffixes:
+        raise CommandError(f"{option} {path}: the file name must end in {', '.join(suffixes)}")
+    if path.exists() and not path.is_file():
+        raise CommandError(f"{option} {path} exists and is not a regular file (a device or a pipe); choose another name")
+    folder = path.parent
+    if not folder.is_dir():
+        raise CommandError(f"{option} {path}: the folder {folder} does not exist; create it first")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CommandError(f"{option} {path}: no permission to write into the folder {folder}")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise CommandError(f"{option} {path} exists and is read-only; choose another name")
+    for what, source in inputs:
+        if source.exists() and path.exists() and os.path.samefile(source, path) or path.resolve() == source.resolve():
+            raise CommandError(f"{option} {path} is the {what}; it would be overwritten: choose another name")
 
-    if name == "lb":
-        return fields.random_lb_field(mesh, k=min(k, mesh.n_vertices - 2), seed=seed)
-    if name in ("grad-z", "rot-z"):
-        v = fields.gradient(mesh, mesh.vertices[:, 2])
-        if name == "rot-z":
-            v = fields.rotate(mesh, v)
-        return fields.normalize(mesh, v)[0]
+
+def _check_outputs(args, inputs):
+    inputs = list(inputs)
+    if args.out:
+        _check_output("--out", args.out, PICTURE_SUFFIXES, inputs)
+        inputs.append(("--out picture", args.out))
+    if args.save:
+        _check_output("--save", args.save, FLOWLINE_SUFFIXES, inputs)
+
+
+def _field_file(name):
+    """The .npy path of --field, checked, or None for the built-in fields."""
+    if name in FIELDS:
+        return None
     path = Path(name)
     if path.suffix != ".npy":
         raise CommandError(f"--field must be one of {', '.join(FIELDS)} or a .npy file, got {name!r}")
     if not path.is_file():
         raise CommandError(f"field file not found: {path}")
+    return path
+
+
+_FIELD_KINDS = {"c": "complex", "i": "integer", "u": "unsigned integer", "b": "boolean", "U": "text", "S": "bytes",
+                "O": "Python object", "V": "structured", "M": "date", "m": "time-delta"}
+
+
+def _read_field(mesh, path):
     try:
-        values = np.load(path)
-    except (OSError, ValueError) as error:
+        values = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as error:
+        if "allow_pickle" in str(error):
+            raise CommandError(f"{path}: the field holds Python objects, which are not read (unpickling can run "
+                               "code); save a float array, e.g. np.save(path, np.asarray(v, dtype=np.float64))") from None
         raise CommandError(f"cannot read {path}: {error}") from None
+    if not isinstance(values, np.ndarray):
+        raise CommandError(f"{path}: a .npz archive, not a single (|F|, 3) array; save the field with np.save")
+    if values.dtype.kind != "f":
+        kind = _FIELD_KINDS.get(values.dtype.kind, str(values.dtype))
+        raise CommandError(f"{path}: the field has {kind} values (dtype {values.dtype}); save real floating-point "
+                           "vectors, e.g. np.save(path, v.astype(np.float64))")
     if values.shape != (mesh.n_faces, 3):
         raise CommandError(f"{path}: a field must have shape (|F|, 3) = ({mesh.n_faces}, 3), got {values.shape}")
     v = torch.from_numpy(np.asarray(values, dtype=np.float64)).to(mesh.dtype)
     if not bool(torch.isfinite(v).all()):
         raise CommandError(f"{path}: the field has NaN or inf values")
-    return fields.normalize(mesh, fields.project(mesh, v))[0]
+    return v
+
+
+def _make_field(mesh, name, seed, k):
+    from . import fields
+
+    try:
+        if name == "lb":
+            return fields.random_lb_field(mesh, k=min(k, mesh.n_vertices - 2), seed=seed)
+        if name in ("grad-z", "rot-z"):
+            z = mesh.vertices[:, 2]
+            v = fields.gradient(mesh, z)
+            if name == "rot-z":
+                v = fields.rotate(mesh, v)
+            # The gradient's rounding is ~eps max|z| per edge length: a flat mesh gives noise.
+            return fields.normalize(mesh, v, reference=float(z.abs().max()) / mesh.mean_edge_length)[0]
+        v = _read_field(mesh, _field_file(name))
+        # The mean norm before projection is the size a normal field's projection is noise of.
+        return fields.normalize(mesh, fields.project(mesh, v), reference=float(fields.norm(mesh, v).mean()))[0]
+    except ValueError as error:
+        hint = " (z is constant: a flat mesh in the xy plane has no grad-z; use --field lb)" if name in FIELDS[1:] else ""
+        raise CommandError(f"--field {name}: {error}{hint}") from None
+
+
+def _check_memory(mesh, n, args):
+    from .expm.memory import SolveMemoryError, check_solve_memory
+
+    try:
+        check_solve_memory(mesh.n_vertices, 3, n, mesh.dtype, mesh.device, method=args.method,
+                           limit=args.max_memory * 1e9)
+    except SolveMemoryError as error:
+        raise CommandError(f"{error}; on the command line: a smaller --n or --t, or a larger --max-memory "
+                           f"(now {args.max_memory:g} GB)") from None
+
+
+def _plain_words(caught, result):
+    """The warnings of a run as summary lines; torch's own notices are dropped."""
+    from .expm import ExpmOverflowWarning
+    from .flowlines import FlowlineEscapeWarning
+    from .operators import NonTangentFieldWarning
+    from .validation import MeshWarning
+
+    lines = []
+    for record in caught:
+        message, category = str(record.message), record.category
+        if "Sparse CSR tensor support is in beta" in message:
+            continue  # about torch's API, not about this run
+        if issubclass(category, FlowlineEscapeWarning):
+            continue  # the escaped-flowlines line says it
+        if issubclass(category, MeshWarning):
+            lines.append(f"note: the mesh has {message}")
+        elif issubclass(category, ExpmOverflowWarning):
+            lines.append("note: the exponential overflowed (NaN or inf samples): the field is too fast for this "
+                         "mesh's triangles; try a smaller --t, or repair the mesh (torchflow info MESH)")
+        elif issubclass(category, NonTangentFieldWarning):
+            lines.append("note: the field, already projected onto the faces, still has a normal part above rounding "
+                         f"on some faces ({message.split(';')[0].split(' (')[0].replace('v is not', 'not')}), "
+                         "typically near-degenerate ones; the flow ignores that part")
+        else:
+            lines.append(f"note: {message}")
+    return list(dict.fromkeys(lines))
+
+
+@contextlib.contextmanager
+def _writing(option, path):
+    """A failed write (disk full, a folder gone read-only) as one line; the writers leave no partial file."""
+    try:
+        yield
+    except OSError as error:
+        raise CommandError(f"{option} {path}: the write failed and nothing was left behind: {error.strerror or error}") from None
 
 
 def _flow_and_render(mesh, args, mesh_label):
     from . import fields
-    from .flowlines import flowlines
+    from .flowlines import default_sample_count, flowlines
 
     if args.out:
         try:
             from .viz import render
         except ImportError as error:
             raise CommandError(f"rendering needs matplotlib ({error}): pip install 'torchflow[viz]', or pass --out ''") from None
+    t = args.t * mesh.characteristic_length
+    n = default_sample_count(mesh, t) if args.n is None else args.n
+    _check_memory(mesh, n, args)
     bar = _stages(["field", "exponential", "rendering"], args.quiet)
     clock = {}
     start = time.perf_counter()
     v = _make_field(mesh, args.field, args.seed, args.k)
     clock["field"] = time.perf_counter() - start
     _advance(bar, "exponential")
-    t = args.t * mesh.characteristic_length
     start = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        result = flowlines(mesh, v, t, args.n, method=args.method)
+    result = flowlines(mesh, v, t, n, method=args.method)
     clock["flow"] = time.perf_counter() - start
+    escaped = int(result.escaped.sum())
+    usable = escaped < mesh.n_vertices
     _advance(bar, "rendering")
     backend = None
-    if args.out:
+    if args.out and usable:
         start = time.perf_counter()
-        image = render(mesh, result, face_values=fields.norm(mesh, v), path=args.out, title=mesh_label,
-                       colorbar_title="|v|", camera=args.view, up_axis=args.up)
+        with _writing("--out", args.out):
+            image = render(mesh, result, face_values=fields.norm(mesh, v), path=args.out, title=mesh_label,
+                           colorbar_title="|v|", camera=args.view, up_axis=args.up)
         clock["render"] = time.perf_counter() - start
         backend = image.backend
-    if args.save:
-        result.save(args.save)
+    if args.save and usable:
+        with _writing("--save", args.save):
+            result.save(args.save)
     _advance(bar)
     bar.close()
     info = result.info
     lines = [
         f"mesh: {mesh_label}: {mesh.n_vertices} vertices, {mesh.n_faces} faces, r_M = {mesh.characteristic_length:.4g}",
+        *(f"note: {note}" for note in mesh.load_notes),
         f"field: {args.field}, normalized to unit mean norm ({clock['field']:.2f} s)",
         f"flow: t = {args.t:g} r_M = {t:.4g}, {result.n_samples} samples from every vertex ({clock['flow']:.2f} s)",
         f"solver: {info.method}, {info.matvecs} products with D_v"
         + (f", {info.accepted_steps} steps" if info.accepted_steps is not None else "")
         + (f", estimated error {info.error_estimate:.1e}" if info.error_estimate is not None else ""),
-        f"escaped flowlines: {int(result.escaped.sum())}",
+        f"escaped flowlines: {escaped}"
+        + (f" of {mesh.n_vertices} (NaN, or further than the field's speed allows: the flow blew up, typically on "
+           "folded or very irregular triangles)" if escaped else ""),
     ]
-    lines += [f"warning: {w.message}" for w in caught]
-    if args.out:
+    return lines, usable, backend, clock
+
+
+def _report(lines, args, usable, backend, clock, caught, result=None):
+    lines = lines + _plain_words(caught, result)
+    if usable and args.out:
         lines.append(f"picture: {args.out} ({backend} backend, {clock['render']:.2f} s)")
-    if args.save:
+    if usable and args.save:
         lines.append(f"flowlines saved: {args.save}")
     print("\n".join(lines))
+
+
+def _run_flow(args, load_mesh, label, inputs):
+    """Check the outputs, load, flow, write, report; the exit status."""
+    _check_outputs(args, inputs)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mesh = load_mesh()
+        lines, usable, backend, clock = _flow_and_render(mesh, args, label)
+    _report(lines, args, usable, backend, clock, caught)
+    if not usable:
+        print(f"torchflow {args.command}: error: every flowline escaped (NaN, or beyond the field's speed bound): "
+              "nothing was written; try a smaller --t, another field, or repair the mesh", file=sys.stderr)
+        return NO_FLOWLINES_STATUS
+    return 0
 
 
 def _demo(args):
     from . import meshes
 
     builders = {"icosphere": lambda: meshes.icosphere(args.subdivisions), "torus": meshes.torus}
-    mesh = builders[args.mesh]()
-    label = f"{args.mesh} (built in)"
-    _flow_and_render(mesh, args, label)
+    return _run_flow(args, builders[args.mesh], f"{args.mesh} (built in)", _field_inputs(args))
+
+
+def _field_inputs(args):
+    path = _field_file(args.field)
+    return [] if path is None else [("--field file", path)]
 
 
 def _flow(args):
-    mesh = _load_mesh(args.mesh)
-    _flow_and_render(mesh, args, Path(args.mesh).name)
+    inputs = [("input mesh", Path(args.mesh))] + _field_inputs(args)
+    return _run_flow(args, lambda: _load_mesh(args.mesh), Path(args.mesh).name, inputs)
 
 
 def _info(args):
@@ -146,36 +306,53 @@ def _info(args):
     from .validation import MeshError, mesh_report
 
     path = Path(args.mesh)
-    if not path.is_file():
-        raise CommandError(f"mesh file not found: {path}")
     try:
         mesh = TriMesh.load(path, validate=False)
         report = mesh_report(mesh.vertices, mesh.faces)
+    except (FileNotFoundError, IsADirectoryError) as error:
+        raise CommandError(str(error)) from None
     except MeshError as error:
         raise CommandError(f"{path}: {error}") from None
     except (OSError, UnicodeDecodeError, ValueError, IndexError) as error:
         raise CommandError(f"cannot read {path}: {error}") from None
     print(f"{path.name}")
+    for note in mesh.load_notes:
+        print(f"note: {note}")
     print(report)
+    return 0
 
 
-def _positive(kind):
+def _number(kind, low=None, high=None, *, finite=False, nonzero=False, what=None):
+    """An argparse type: ``kind(text)`` within [low, high], finite / nonzero when asked."""
     def parse(text):
-        value = kind(text)
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what or ('an integer' if kind is int else 'a number')}, got {text!r}") from None
+        if finite and not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+        if nonzero and value == 0:
+            raise argparse.ArgumentTypeError(f"must not be 0 (a flow of length 0 has nothing to show), got {text}")
+        if low is not None and not value >= low or high is not None and not value <= high:
+            bounds = f"between {low} and {high}" if high is not None else f"at least {low}"
+            raise argparse.ArgumentTypeError(f"must be {what or bounds}, got {text}")
         return value
 
     return parse
 
 
 def _flow_options(parser, default_out):
-    parser.add_argument("--field", default="lb", help="lb (random Laplace-Beltrami field), grad-z, rot-z, or a (|F|, 3) .npy file (default: lb)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random lb field (default: 0)")
-    parser.add_argument("--k", type=_positive(int), default=100, help="eigenfunctions in the lb field (default: 100)")
-    parser.add_argument("--t", type=float, default=0.1, help="flow time in units of r_M, negative flows backwards (default: 0.1)")
-    parser.add_argument("--n", type=_positive(int), default=None, help="samples per flowline (default: 300 t / r_M, at least 2)")
+    parser.add_argument("--field", default="lb", help="lb (random Laplace-Beltrami field), grad-z, rot-z, or a (|F|, 3) .npy file of floats (default: lb)")
+    parser.add_argument("--seed", type=_number(int, 0), default=0, help="seed of the random lb field, 0 or more (default: 0)")
+    parser.add_argument("--k", type=_number(int, 1), default=100, help="eigenfunctions in the lb field (default: 100)")
+    parser.add_argument("--t", type=_number(float, finite=True, nonzero=True), default=0.1,
+                        help="flow time in units of r_M, finite and nonzero, negative flows backwards (default: 0.1)")
+    parser.add_argument("--n", type=_number(int, 2, what="at least 2 (the start and the end)"), default=None,
+                        help="samples per flowline (default: 300 t / r_M, at least 2)")
     parser.add_argument("--method", choices=METHODS, default="krylov", help="exponential solver (default: krylov)")
+    parser.add_argument("--max-memory", type=_number(float, 1e-3, finite=True, what="a positive number of GB"),
+                        default=DEFAULT_MAX_MEMORY_GB,
+                        help=f"refuse a solve needing more GB than this for samples and basis (default: {DEFAULT_MAX_MEMORY_GB:g})")
     parser.add_argument("--out", type=lambda text: Path(text) if text else None, default=default_out,
                         help=f"PNG picture to write, '' for none (default: {default_out})")
     parser.add_argument("--save", type=Path, default=None, help="also save the flowlines (.npz, .ply, .obj or .vtk)")
@@ -185,12 +362,13 @@ def _flow_options(parser, default_out):
 
 
 def build_parser():
-    parser = argparse.ArgumentParser(prog="torchflow", description="Functional flowlines of tangent vector fields on triangle meshes.")
+    parser = _Parser(prog="torchflow", description="Functional flowlines of tangent vector fields on triangle meshes.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     demo = commands.add_parser("demo", help="flowlines of a random field on a built-in mesh, rendered to a PNG",
                                description="Flowlines from every vertex of a built-in mesh (no files needed) for a random Laplace-Beltrami field at t = 0.1 r_M, rendered to a PNG.")
     demo.add_argument("--mesh", choices=("icosphere", "torus"), default="icosphere", help="built-in mesh (default: icosphere)")
-    demo.add_argument("--subdivisions", type=int, default=4, help="icosphere subdivisions: 4 gives 2562 vertices (default: 4)")
+    demo.add_argument("--subdivisions", type=_number(int, 0, MAX_SUBDIVISIONS), default=4,
+                      help=f"icosphere subdivisions, 0 to {MAX_SUBDIVISIONS}: 4 gives 2562 vertices (default: 4)")
     _flow_options(demo, Path("demo.png"))
     demo.set_defaults(run=_demo)
     flow = commands.add_parser("flow", help="flowlines on a mesh file", description="Flowlines from every vertex of MESH (OBJ, OFF, PLY or STL).")
@@ -206,11 +384,17 @@ def build_parser():
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        args.run(args)
+        return args.run(args)
     except CommandError as error:
-        print(f"torchflow {args.command}: error: {error}", file=sys.stderr)
-        return 2
-    return 0
+        message = str(error)
+    except MemoryError as error:
+        message = f"out of memory: {error or 'an allocation failed'}"
+    except RuntimeError as error:
+        if "alloc" not in str(error) and "out of memory" not in str(error):
+            raise
+        message = f"out of memory: {str(error).splitlines()[0]}"
+    print(f"torchflow {args.command}: error: {message}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":
