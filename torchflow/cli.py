@@ -29,6 +29,8 @@ FLOWLINE_SUFFIXES = (".npz", ".ply", ".obj", ".vtk")
 MAX_SUBDIVISIONS = 9
 #: The default --max-memory in GB: a larger solve is refused unless asked for.
 DEFAULT_MAX_MEMORY_GB = 4.0
+#: A .npy field whose tangential part is a smaller share of its mean norm is refused as normal.
+NORMAL_FIELD_SHARE = 1e-6
 #: Status when the command ran but no flowline came out usable.
 NO_FLOWLINES_STATUS = 1
 
@@ -152,8 +154,14 @@ def _make_field(mesh, name, seed, k):
             # The gradient's rounding is ~eps max|z| per edge length: a flat mesh gives noise.
             return fields.normalize(mesh, v, reference=float(z.abs().max()) / mesh.mean_edge_length)[0]
         v = _read_field(mesh, _field_file(name))
-        # The mean norm before projection is the size a normal field's projection is noise of.
-        return fields.normalize(mesh, fields.project(mesh, v), reference=float(fields.norm(mesh, v).mean()))[0]
+        tangential = fields.project(mesh, v)
+        size = float(fields.norm(mesh, v).mean())
+        share = float(fields.norm(mesh, tangential).mean()) / size if size > 0 else 0.0
+        if 0 < share < NORMAL_FIELD_SHARE:
+            # A normal field written with the mesh's file precision keeps a tangential part of
+            # that precision (1e-8 for 8 decimals): noise, not a field, once normalized.
+            raise ValueError(f"the field is normal to the surface: its tangential part is {share:.1e} of its size")
+        return fields.normalize(mesh, tangential, reference=size)[0]
     except ValueError as error:
         hint = " (z is constant: a flat mesh in the xy plane has no grad-z; use --field lb)" if name in FIELDS[1:] else ""
         raise CommandError(f"--field {name}: {error}{hint}") from None

@@ -184,7 +184,8 @@ def _dtype_range_problem(dtype, faces, face_cross, vertices) -> Optional[str]:
     corners = vertices.detach().double()[faces]
     squared_edges = (corners - corners[:, [1, 2, 0]]).square().sum(2)
     largest = max(float(area.max()), float(squared_edges.max()))
-    positive = area[area > 0]
+    # Norms square their entries: areas of 1e-180 already come out as 0 in float64.
+    positive = torch.cat([area[area > 0], squared_edges[squared_edges > 0]])
     smallest = float(positive.min()) if len(positive) else math.inf
     name = str(dtype).replace("torch.", "")
     hint = "rescale the vertices (e.g. to unit size)" + (" or use float64" if dtype != torch.float64 else "")
@@ -195,7 +196,7 @@ def _dtype_range_problem(dtype, faces, face_cross, vertices) -> Optional[str]:
         )
     if not smallest**2 > limits.tiny * _RANGE_MARGIN:
         return (
-            f"the mesh is too small for {name}: the smallest face area is {smallest:.3g}, and its square "
+            f"the mesh is too small for {name}: face areas or squared edge lengths go down to {smallest:.3g}, and their squares "
             f"underflows {name} (smallest normal {limits.tiny:.3g}) inside the operators — {hint}"
         )
     return None
