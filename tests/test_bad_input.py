@@ -63,6 +63,15 @@ def test_good_scalar_times_still_work():
     torch.testing.assert_close(tf.expm_multiply(EYE, ONES, [0, torch.tensor(1.0, dtype=torch.float64)])[1], math.e * ONES)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_overflow_warning_suggests_float64_only_on_float32(dtype):
+    A = 1000.0 * torch.eye(3, dtype=dtype)  # exp(1000) overflows both dtypes
+    with pytest.warns(tf.expm.ExpmOverflowWarning) as caught:
+        tf.expm_multiply(A, torch.ones(3, dtype=dtype), 1.0)
+    message = str(caught[0].message)
+    assert ("Use float64" in message) == (dtype == torch.float32) and one_line(message)
+
+
 # ---------------------------------------------------------------------------- API: memory
 def test_memory_estimate_is_output_plus_krylov_basis():
     n, k, times = 1000, 3, 7
