@@ -178,7 +178,7 @@ def _check_memory(mesh, n, args):
                            f"(now {args.max_memory:g} GB)") from None
 
 
-def _plain_words(caught, result):
+def _plain_words(caught):
     """The warnings of a run as summary lines; torch's own notices are dropped."""
     from .expm import ExpmOverflowWarning
     from .flowlines import FlowlineEscapeWarning
@@ -198,9 +198,9 @@ def _plain_words(caught, result):
             lines.append("note: the exponential overflowed (NaN or inf samples): the field is too fast for this "
                          "mesh's triangles; try a smaller --t, or repair the mesh (torchflow info MESH)")
         elif issubclass(category, NonTangentFieldWarning):
-            lines.append("note: the field, already projected onto the faces, still has a normal part above rounding "
-                         f"on some faces ({message.split(';')[0].split(' (')[0].replace('v is not', 'not')}), "
-                         "typically near-degenerate ones; the flow ignores that part")
+            where = message.split(" (")[0].replace("v is not tangent on ", "")
+            lines.append(f"note: the field has a normal part beyond rounding on {where} (typically near-degenerate "
+                         "ones); the flow ignores that part")
         else:
             lines.append(f"note: {message}")
     return list(dict.fromkeys(lines))
@@ -268,8 +268,8 @@ def _flow_and_render(mesh, args, mesh_label):
     return lines, usable, backend, clock
 
 
-def _report(lines, args, usable, backend, clock, caught, result=None):
-    lines = lines + _plain_words(caught, result)
+def _report(lines, args, usable, backend, clock, caught):
+    lines = lines + _plain_words(caught)
     if usable and args.out:
         lines.append(f"picture: {args.out} ({backend} backend, {clock['render']:.2f} s)")
     if usable and args.save:
