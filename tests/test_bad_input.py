@@ -96,6 +96,7 @@ def test_expm_multiply_checks_memory_against_the_device(monkeypatch):
     import torchflow.expm.memory as memory
 
     monkeypatch.setattr(memory, "available_memory", lambda device: 10**5)  # a device with 100 kB free
+    monkeypatch.setattr(memory, "SMALL_SOLVE", 0)
     with pytest.raises(SolveMemoryError, match="more than the 100 kB available on cpu") as raised:
         tf.expm_multiply(EYE, ONES, torch.linspace(0, 1, 2000, dtype=torch.float64))
     assert one_line(raised.value)

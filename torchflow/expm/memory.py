@@ -15,6 +15,9 @@ import torch
 #: operator, the mesh and the caller's own tensors need the rest.
 AVAILABLE_SHARE = 0.9
 
+#: Solves below this many bytes are not checked: any machine that runs torch has that much.
+SMALL_SOLVE = 64 * 2**20
+
 #: Working (n, k) blocks besides the output, per method; Krylov's follows m_max.
 _WORKING_BLOCKS = {"taylor": 4, "ode": 12}
 
@@ -26,12 +29,13 @@ class SolveMemoryError(MemoryError):
 def available_memory(device):
     """Bytes available for new tensors on ``device`` now, or None when unknown.
 
-    CUDA: the driver's free memory. CPU: ``MemAvailable`` of /proc/meminfo (Linux), else
-    the free physical pages.
+    CUDA: the driver's free memory plus what torch's caching allocator holds unused.
+    CPU: ``MemAvailable`` of /proc/meminfo (Linux), else the free physical pages.
     """
     device = torch.device(device)
     if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
+        cached = torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
+        return torch.cuda.mem_get_info(device)[0] + cached
     if device.type != "cpu":
         return None
     try:
@@ -92,6 +96,8 @@ def check_solve_memory(n, k, n_times, dtype, device, *, method="krylov", options
     blocks = working_blocks(method, n, options)
     block = n * k * itemsize
     estimate = (n_times + blocks) * block
+    if limit is None and estimate < SMALL_SOLVE:
+        return estimate  # no system query on every small call (training loops)
     available = available_memory(device)
     budgets = [b for b in (limit, None if available is None else AVAILABLE_SHARE * available) if b is not None]
     budget = min(budgets, default=math.inf)
