@@ -77,11 +77,12 @@ def test_memory_estimate_is_output_plus_krylov_basis():
     n, k, times = 1000, 3, 7
     expected = (times + 129) * n * k * 8  # default m_max 128: 129 blocks
     assert check_solve_memory(n, k, times, torch.float64, "cpu") == expected
-    assert working_blocks("krylov", 50) == 51  # capped at n + 1
-    assert working_blocks("krylov", n, {"orth": "full"}) == 33
+    assert working_blocks("krylov", 50, k, torch.float64, "cpu") == 51  # capped at n + 1
+    assert working_blocks("krylov", n, k, torch.float64, "cpu", {"orth": "full"}) == 33
+    assert check_solve_memory(n, k, times, torch.float64, "cpu", output_dtype=torch.float32) == expected - times * n * k * 4
     with pytest.raises(SolveMemoryError, match="limit of 100 kB") as raised:
         check_solve_memory(n, k, times, torch.float32, "cpu", limit=1e5)
-    assert one_line(raised.value) and str(raised.value).endswith("use fewer sample times or a smaller m_max")
+    assert one_line(raised.value) and str(raised.value).endswith("use fewer sample times or a smaller max_memory (a smaller basis)")
 
 
 def test_flowlines_refuse_a_grid_too_large_before_allocating_it():

@@ -1,43 +1,39 @@
-"""The memory a solve will hold, checked before it starts against what the device has.
+"""Memory a solve takes: what the device has free, the Krylov basis that fits, and the check.
 
-    estimate = (len(t) + blocks) · n · k · itemsize
+The basis of :func:`~torchflow.expm.krylov.expm_multiply_krylov` is (m + 1) blocks of n × k
+elements; at |V| = 2621442, k = 3 and m = 84 that is 5.3 GB in float64, more than the
+flow's output. :func:`basis_size` caps m by a byte budget; the stepper then takes shorter
+steps on the smaller basis. Before a solve starts, :func:`check_solve_memory` refuses one
+whose estimate
 
-the output X(t_i) for every time plus the method's working blocks of n × k (the Krylov
-basis: m_max + 1 blocks, capped at n + 1). Refusing up front beats an allocation failure
-minutes in, or a machine pushed into swap.
+    estimate = len(t) · n · k · itemsize(output) + blocks · n · k · itemsize
+
+(the output plus the method's working blocks, for Krylov the basis) exceeds what the
+device has: an allocation failure minutes in, or a machine pushed into swap, is worse.
 """
 import math
 import os
 
 import torch
 
+#: Fraction of the available memory the basis may take under ``max_memory="auto"``.
+AUTO_FRACTION = 0.125
+#: Fewest blocks a memory budget may leave (below that, steps become too short to pay).
+MIN_BLOCKS = 8
 #: Refuse a solve whose estimate exceeds this share of the memory available now: the
 #: operator, the mesh and the caller's own tensors need the rest.
 AVAILABLE_SHARE = 0.9
-
 #: Solves below this many bytes are not checked: any machine that runs torch has that much.
 SMALL_SOLVE = 64 * 2**20
-
-#: Working (n, k) blocks besides the output, per method; Krylov's follows m_max.
+#: Working (n, k) blocks besides the output, per method; Krylov's follow :func:`basis_size`.
 _WORKING_BLOCKS = {"taylor": 4, "ode": 12}
 
 
-class SolveMemoryError(MemoryError):
-    """A solve would need more memory than the device has available (or than allowed)."""
-
-
-def available_memory(device):
-    """Bytes available for new tensors on ``device`` now, or None when unknown.
-
-    CUDA: the driver's free memory plus what torch's caching allocator holds unused.
-    CPU: ``MemAvailable`` of /proc/meminfo (Linux), else the free physical pages.
-    """
+def available_memory(device) -> int:
+    """Bytes that can still be allocated on ``device``: free GPU memory, or MemAvailable on Linux."""
     device = torch.device(device)
     if device.type == "cuda":
-        cached = torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
-        return torch.cuda.mem_get_info(device)[0] + cached
-    if device.type != "cpu":
-        return None
+        return int(torch.cuda.mem_get_info(device)[0])
     try:
         with open("/proc/meminfo") as handle:
             for line in handle:
@@ -45,18 +41,58 @@ def available_memory(device):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (AttributeError, ValueError, OSError):
-        return None
+    return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
 
 
-def working_blocks(method, n, options=None):
-    """(n, k) blocks a method holds besides its output (Krylov: min(m_max, n) + 1)."""
+def _gigabytes(count: float) -> str:
+    return f"{count / 1e9:.2f} GB"
+
+
+def basis_size(m_max: int, n: int, k: int, dtype, device, max_memory="auto"):
+    """The Krylov size m for n × k blocks and why: ``(m, reason)``.
+
+    Parameters
+    ----------
+    m_max : int
+        The size asked for (the option or the method's default).
+    n, k : int
+        Block shape.
+    dtype, device
+        Of the basis.
+    max_memory : int, float, "auto" or None
+        Byte budget for the m + 1 blocks; ``"auto"``: :data:`AUTO_FRACTION` of
+        :func:`available_memory`; None: unlimited. A budget never goes below
+        :data:`MIN_BLOCKS` blocks.
+    """
+    size, reason = min(m_max, n), f"m_max = {m_max}" if m_max <= n else f"n = {n} (the whole space)"
+    if max_memory is None:
+        return size, reason
+    if max_memory == "auto":
+        budget, source = AUTO_FRACTION * available_memory(device), f"{AUTO_FRACTION:g} of the available memory"
+    elif isinstance(max_memory, (int, float)) and not isinstance(max_memory, bool) and max_memory > 0:
+        budget, source = float(max_memory), "max_memory"
+    else:
+        raise ValueError(f"max_memory must be a positive number of bytes, 'auto' or None, got {max_memory!r}")
+    block = n * k * torch.empty((), dtype=dtype).element_size()
+    fitting = max(MIN_BLOCKS, int(budget // block) - 1)
+    if fitting < size:
+        return fitting, (
+            f"memory: {source} is {_gigabytes(budget)}, room for {fitting + 1} blocks of {_gigabytes(block)} "
+            f"(m_max {m_max} would need {_gigabytes((min(m_max, n) + 1) * block)})"
+        )
+    return size, reason
+
+
+class SolveMemoryError(MemoryError):
+    """A solve would need more memory than the device has available (or than allowed)."""
+
+
+def working_blocks(method, n, k, dtype, device, options=None):
+    """(n, k) blocks a method holds besides its output (Krylov: m + 1 of :func:`basis_size`)."""
     options = options or {}
     if method == "krylov":
         m_max = options.get("m_max") or (32 if options.get("orth") == "full" else 128)
-        return min(int(m_max), n) + 1
+        return basis_size(int(m_max), n, k, dtype, device, options.get("max_memory", "auto"))[0] + 1
     if method == "dense":
         return n  # the n × n exponential
     return _WORKING_BLOCKS.get(method, 4)
@@ -70,7 +106,7 @@ def format_bytes(count):
     return f"{count} B"
 
 
-def check_solve_memory(n, k, n_times, dtype, device, *, method="krylov", options=None, limit=None):
+def check_solve_memory(n, k, n_times, dtype, device, *, method="krylov", options=None, limit=None, output_dtype=None):
     """Raise :class:`SolveMemoryError` when a solve will not fit; return the estimate in bytes.
 
     Parameters
@@ -78,13 +114,16 @@ def check_solve_memory(n, k, n_times, dtype, device, *, method="krylov", options
     n, k : int
         B is (n, k): rows (|V| for flowlines) and columns (3 coordinates).
     n_times : int
-        Output times (samples per flowline).
+        Output times to allocate (samples per flowline; 0 when the caller gave ``out=``).
     dtype, device
-        Of the output and the basis.
+        Of the solve and its basis.
     method, options
-        The solver and its options (``m_max``, ``orth``), which size the working blocks.
+        The solver and its options (``m_max``, ``max_memory``, ``orth``), which size the
+        working blocks.
     limit : int, optional
         A budget in bytes below what the device has (the command line's --max-memory).
+    output_dtype : torch.dtype, optional
+        Of the samples, when narrower than the solve's (float32 samples); default dtype.
 
     Raises
     ------
@@ -93,22 +132,29 @@ def check_solve_memory(n, k, n_times, dtype, device, *, method="krylov", options
         the message gives the estimate, what it is made of and how to lower it.
     """
     itemsize = torch.empty((), dtype=dtype).element_size()
-    blocks = working_blocks(method, n, options)
+    sample_size = torch.empty((), dtype=output_dtype or dtype).element_size()
+    output = n_times * n * k * sample_size
+    options = options or {}
     block = n * k * itemsize
-    estimate = (n_times + blocks) * block
-    if limit is None and estimate < SMALL_SOLVE:
-        return estimate  # no system query on every small call (training loops)
+    uncapped = working_blocks(method, n, k, dtype, device, {**options, "max_memory": None})
+    if limit is None and output + uncapped * block < SMALL_SOLVE:
+        return output + uncapped * block  # small even with an uncapped basis: no system query per call
+    blocks = working_blocks(method, n, k, dtype, device, options)
+    basis = blocks * block
+    estimate = output + basis
     available = available_memory(device)
-    budgets = [b for b in (limit, None if available is None else AVAILABLE_SHARE * available) if b is not None]
-    budget = min(budgets, default=math.inf)
+    budget = min(AVAILABLE_SHARE * available, math.inf if limit is None else limit)
     if estimate > budget:
+        hints = ["fewer sample times"]
+        if sample_size == 8:
+            hints.append("float32 samples (out= or sample_dtype=)")
+        if method == "krylov":
+            hints.append("a smaller max_memory (a smaller basis)")
         where = f"the limit of {format_bytes(limit)}" if budget == limit else (
             f"the {format_bytes(available)} available on {torch.device(device)}")
         raise SolveMemoryError(
             f"this solve needs about {format_bytes(estimate)} ({n_times} output times x {n} x {k} "
-            f"{str(dtype).replace('torch.', '')}: {format_bytes(n_times * block)}, plus {blocks} working blocks "
-            f"({method}): {format_bytes(blocks * block)}), more than {where}: use fewer sample times"
-            + (", float32" if dtype == torch.float64 else "")
-            + (" or a smaller m_max" if method == "krylov" else "")
+            f"{str(output_dtype or dtype).replace('torch.', '')}: {format_bytes(output)}, plus {blocks} working blocks "
+            f"({method}): {format_bytes(basis)}), more than {where}: use " + " or ".join(hints)
         )
     return estimate
