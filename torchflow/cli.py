@@ -89,15 +89,14 @@ def _check_output(option, path, suffixes, inputs):
     if path.exists() and not os.access(path, os.W_OK):
         raise CommandError(f"{option} {path} exists and is read-only; choose another name")
     for what, source in inputs:
-        if source.exists() and path.exists() and os.path.samefile(source, path) or path.resolve() == source.resolve():
+        # samefile also sees through hard links; resolve() covers a path that does not exist yet.
+        if (source.exists() and path.exists() and os.path.samefile(source, path)) or path.resolve() == source.resolve():
             raise CommandError(f"{option} {path} is the {what}; it would be overwritten: choose another name")
 
 
 def _check_outputs(args, inputs):
-    inputs = list(inputs)
     if args.out:
         _check_output("--out", args.out, PICTURE_SUFFIXES, inputs)
-        inputs.append(("--out picture", args.out))
     if args.save:
         _check_output("--save", args.save, FLOWLINE_SUFFIXES, inputs)
 
