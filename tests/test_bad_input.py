@@ -184,6 +184,8 @@ def test_unavailable_devices_are_named(device, words):
     with pytest.raises(ValueError, match=words) as raised:
         TriMesh(sphere.vertices, sphere.faces, device=device)
     assert one_line(raised.value)
+    with pytest.raises(ValueError, match=words):
+        sphere.to(device)
 
 
 # ---------------------------------------------------------------------------- API: fields

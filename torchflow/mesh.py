@@ -185,6 +185,8 @@ class TriMesh:
         """A copy on another device and/or float dtype (no re-validation)."""
         if dtype is not None and dtype not in _FLOAT_DTYPES:
             raise MeshError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        if device is not None:
+            device = _available_device(device)
         return TriMesh(self.vertices.to(device=device, dtype=dtype), self.faces.to(device=device), validate=False)
 
     def with_vertices(self, vertices):
