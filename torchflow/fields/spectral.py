@@ -12,8 +12,6 @@ normalized to unit area-weighted mean norm (the constant φ_0 is skipped: its gr
 vanishes).
 """
 import hashlib
-import os
-import tempfile
 import weakref
 from pathlib import Path
 
@@ -22,6 +20,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
+from .._files import atomic_open
 from ..operators import cotan_laplacian
 from ..operators._sparse import to_scipy
 from .basic import gradient, normalize
@@ -59,14 +58,8 @@ def _write_cached(cache_dir, key, values, vectors):
     """Write atomically: a temporary file in the same folder, then a rename."""
     folder = Path(cache_dir)
     folder.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=folder, prefix=".lb-eigenpairs-", suffix=".npz")
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            np.savez(stream, values=values, vectors=vectors)
-        os.replace(temporary, folder / f"lb-eigenpairs-{key}-{len(values)}.npz")
-    except BaseException:
-        os.unlink(temporary)
-        raise
+    with atomic_open(folder / f"lb-eigenpairs-{key}-{len(values)}.npz", "wb") as stream:
+        np.savez(stream, values=values, vectors=vectors)
 
 
 def _solve_eigenpairs(mesh, count):
