@@ -27,7 +27,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._files import atomic_path
 from .expm import expm_multiply
+from .expm.memory import check_solve_memory
 from .operators import CovariantDerivative
 
 #: Samples per flowline per unit of t / r_M (thesis ch. 5: n r_M / t ≈ 300 is ample).
@@ -98,18 +100,23 @@ class Flowlines:
         return (self.distance_to_surface() > threshold).any(0)
 
     def save(self, path):
-        """Write ``.npz`` (points, times, vertices, faces, field), or ``.ply``/``.obj`` polylines."""
+        """Write ``.npz`` (points, times, vertices, faces, field), or ``.ply``/``.obj``/``.vtk`` polylines.
+
+        The file is written under a temporary name in the same folder and renamed into
+        place: a failed write leaves no partial file.
+        """
         path = Path(path)
         suffix = path.suffix.lower()
         if suffix == ".npz":
-            np.savez_compressed(
-                path,
-                points=self.points.detach().cpu().numpy(),
-                times=self.times.detach().cpu().numpy(),
-                vertices=self.mesh.vertices.detach().cpu().numpy(),
-                faces=self.mesh.faces.cpu().numpy(),
-                field=self.field.detach().cpu().numpy(),
-            )
+            with atomic_path(path) as temporary:
+                np.savez_compressed(
+                    temporary,
+                    points=self.points.detach().cpu().numpy(),
+                    times=self.times.detach().cpu().numpy(),
+                    vertices=self.mesh.vertices.detach().cpu().numpy(),
+                    faces=self.mesh.faces.cpu().numpy(),
+                    field=self.field.detach().cpu().numpy(),
+                )
         elif suffix in (".ply", ".obj", ".vtk"):
             from .viz.export import save_polylines
 
@@ -139,7 +146,7 @@ def closest_points(mesh, points, *, progress=False, chunk=20000):
     return closest, distances
 
 
-def _sample_times(mesh, t, n, times):
+def _sample_times(mesh, t, n, times, check_memory):
     if times is not None:
         if t is not None or n is not None:
             raise ValueError("give either t (and optionally n) or times, not both")
@@ -155,6 +162,8 @@ def _sample_times(mesh, t, n, times):
     n = default_sample_count(mesh, t) if n is None else int(n)
     if n < 2:
         raise ValueError(f"n must be at least 2 (the start and the end), got {n}")
+    # Before the grid itself: n = 1e11 must be refused, not allocated.
+    check_memory(n)
     return torch.linspace(0.0, t, n, dtype=mesh.dtype, device=mesh.device)
 
 
@@ -218,8 +227,20 @@ def flowlines(
     -------
     Flowlines
         ``.points`` has shape (n, |V|, 3).
+
+    Raises
+    ------
+    ValueError
+        t not finite, n below 2, t together with times.
+    SolveMemoryError
+        (a MemoryError) the samples and the solver's basis would not fit in the memory
+        available; raised before anything is allocated.
     """
-    sample_times = _sample_times(mesh, t, n, times)
+    def check_memory(count):
+        check_solve_memory(mesh.n_vertices, 3, 0 if out is not None else count, mesh.dtype, mesh.device,
+                           method=method, options=options, output_dtype=sample_dtype)
+
+    sample_times = _sample_times(mesh, t, n, times, check_memory)
     if sample_dtype is not None and out is None:
         if sample_dtype not in (torch.float32, torch.float64):
             raise TypeError(f"sample_dtype must be torch.float32 or torch.float64, got {sample_dtype}")
