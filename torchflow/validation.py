@@ -173,22 +173,29 @@ def _edge_names(topo: topology.EdgeTopology, edge_ids: torch.Tensor, what: str) 
 _RANGE_MARGIN = 10.0
 
 
-def _dtype_range_problem(dtype, faces, face_cross, vertices) -> Optional[str]:
+def _dtype_range_problem(dtype, faces, face_cross, vertices, bbox_diag) -> Optional[str]:
     """Areas or squared edge lengths whose squares overflow or underflow in the mesh's dtype.
 
     The checks above run in float64; the operators do not, and they form squares of areas
     and of squared lengths (norms of cross products, cotangent weights). A float32 mesh
     at scale 1e12 gets inf or NaN there, one at scale 1e-12 zeros, deep inside the first
     operator; scales 1e-8 to 1e8 (areas 1e-18 to 1e16) work.
+
+    Faces that pass the zero-area check have area > 1e-12 d² and squared edges > 4e-24 d²
+    (d the bounding-box diagonal), and none exceeds d²; where those bounds already keep the
+    squares in range (float64 at any everyday scale) no pass over the faces is needed.
     """
     limits = torch.finfo(dtype)
+    if (4e-24 * bbox_diag**2) ** 2 > limits.tiny * _RANGE_MARGIN and bbox_diag**4 * _RANGE_MARGIN < limits.max:
+        return None
     area = 0.5 * torch.linalg.vector_norm(face_cross, dim=1)
-    corners = vertices.detach().double()[faces]
-    squared_edges = (corners - corners[:, [1, 2, 0]]).square().sum(2)
+    corners = gather_rows(vertices.detach().double(), faces)
+    squared_edges = (corners - corners.roll(-1, dims=1)).square().sum(2)
     largest = max(float(area.max()), float(squared_edges.max()))
     # Norms square their entries: areas of 1e-180 already come out as 0 in float64.
-    positive = torch.cat([area[area > 0], squared_edges[squared_edges > 0]])
-    smallest = float(positive.min()) if len(positive) else math.inf
+    smallest = min(
+        float(torch.where(area > 0, area, math.inf).min()), float(torch.where(squared_edges > 0, squared_edges, math.inf).min())
+    )
     name = str(dtype).replace("torch.", "")
     hint = "rescale the vertices (e.g. to unit size)" + (" or use float64" if dtype != torch.float64 else "")
     if not largest**2 * _RANGE_MARGIN < limits.max:
@@ -296,9 +303,10 @@ def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9)
     _raise_if_any(problems)
 
     face_cross = _face_cross(vertices, faces)
-    range_problem = _dtype_range_problem(vertices.dtype, faces, face_cross, vertices)
+    bbox_diag = _bbox_diag(vertices, faces)
+    range_problem = _dtype_range_problem(vertices.dtype, faces, face_cross, vertices, bbox_diag)
     _raise_if_any([range_problem] if range_problem else [])
-    zero_area, threshold = _zero_area_mask(face_cross, repeated, _bbox_diag(vertices, faces))
+    zero_area, threshold = _zero_area_mask(face_cross, repeated, bbox_diag)
     topo = topology.edge_topology(faces)
     nonmanifold = topology.nonmanifold_edges(faces, topology=topo)
     inconsistent = topology.inconsistent_edges(faces, topology=topo)
