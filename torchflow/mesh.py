@@ -228,7 +228,7 @@ class TriMesh:
         return f"TriMesh(n_vertices={self.n_vertices}, n_faces={self.n_faces}, dtype={self.dtype}, device={self.device})"
 
     # ------------------------------------------------------------------ geometry
-    @cached_property
+    @property
     def face_corners(self):
         """(|F|, 3, 3): positions of the three corners of each face."""
         return gather_rows(self.vertices, self.faces)

@@ -160,9 +160,9 @@ def _one_ring_pattern(mesh):
 
     Returns
     -------
-    crow_indices : (|V| + 1,) long
-    col_indices : (nnz,) long, nnz = 2|E| + #referenced vertices
-    slots : (9|F|,) long, the CSR position of pair (f, a, b) at 9f + 3a + b, i.e. of
+    crow_indices : (|V| + 1,) int32 (long past 2³¹ non-zeros, as the other two)
+    col_indices : (nnz,) int32, nnz = 2|E| + #referenced vertices
+    slots : (9|F|,) int32, the CSR position of pair (f, a, b) at 9f + 3a + b, i.e. of
         row faces[f, a] and column faces[f, b]
     """
     topo, faces, n = mesh.edge_topology, mesh.faces, mesh.n_vertices
@@ -203,7 +203,10 @@ def _one_ring_pattern(mesh):
         ],
         dim=1,
     )
-    return crow, col, slots.reshape(-1)
+    # 32-bit indices halve the pattern (slots has 9|F| entries) and are what the CSR products
+    # run on anyway (expm's Operator would otherwise keep a 32-bit copy of its own).
+    index_dtype = torch.int32 if crow[-1] < 2**31 else torch.long
+    return crow.to(index_dtype), col.to(index_dtype), slots.reshape(-1).to(index_dtype)
 
 
 def covariant_derivative(mesh, v, *, strict=False):
