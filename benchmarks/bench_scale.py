@@ -74,8 +74,9 @@ def run_child(n_vertices, scipy_max, render, save):
     stage("escape check", lambda: escaped_flowlines(mesh, v, points, times))
     del points
     other = field_of(mesh, z - 0.5 * x * y + 0.3 * y)
-    again = []
+    again, lines = [], None
     for _ in range(3):
+        lines = None  # one set of samples alive at a time, as in a user's loop
         start = time.perf_counter()
         lines = flowlines(mesh, other, t, 30)
         again.append(time.perf_counter() - start)

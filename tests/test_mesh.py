@@ -6,7 +6,7 @@ import pytest
 import torch
 import trimesh
 
-from helpers import shared_mesh_path
+from helpers import bumpy_sphere, shared_mesh_path
 from torchflow import MeshError, TriMesh, meshes
 
 TETRAHEDRON = (
@@ -136,3 +136,18 @@ def test_local_edge_lengths_average_the_edges_at_each_vertex():
     edges, lengths = mesh.edges.reshape(-1), mesh.edge_lengths.repeat_interleave(2)
     total = torch.zeros(mesh.n_vertices, dtype=torch.float64).index_add(0, edges, lengths)
     torch.testing.assert_close(mesh.local_edge_lengths, total / torch.bincount(edges), rtol=1e-14, atol=0)
+
+
+@pytest.mark.parametrize("make", [lambda: bumpy_sphere(), lambda: meshes.grid(5, 4)], ids=["closed", "open"])
+def test_local_edge_lengths_average_each_faces_edges(make):
+    mesh = make()
+    total = torch.zeros(mesh.n_vertices, dtype=torch.float64)
+    count = torch.zeros(mesh.n_vertices, dtype=torch.float64)
+    for face in mesh.faces.tolist():
+        for a in range(3):
+            i, j = face[a], face[(a + 1) % 3]
+            length = float(torch.linalg.vector_norm(mesh.vertices[i] - mesh.vertices[j]))
+            for end in (i, j):
+                total[end] += length
+                count[end] += 1
+    torch.testing.assert_close(mesh.local_edge_lengths, total / count, rtol=1e-13, atol=0)

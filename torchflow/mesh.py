@@ -287,20 +287,27 @@ class TriMesh:
     def edge_lengths(self):
         """(|E|,): lengths of the unique edges, in the order of :attr:`edges`."""
         e = self.edges
-        return torch.linalg.vector_norm(self.vertices[e[:, 1]] - self.vertices[e[:, 0]], dim=1)
+        ends = gather_rows(self.vertices, e)
+        return torch.linalg.vector_norm(ends[:, 1] - ends[:, 0], dim=1)
 
     @cached_property
     def local_edge_lengths(self):
         """(|V|,): mean length of the edges at each vertex (0 for unreferenced vertices).
 
         Taken over the faces' edges, so each edge counts once per face it borders (the
-        plain mean on closed manifold meshes); no edge table is needed.
+        plain mean on closed manifold meshes): Σ_e c_e |e| / Σ_e c_e over the edges e at the
+        vertex, c_e the number of faces of e.
         """
-        corners = self.face_corners.detach()
-        lengths = torch.linalg.vector_norm(corners[:, [1, 2, 0]] - corners, dim=2)  # edge a → a+1
-        ends = torch.cat([self.faces, self.faces[:, [1, 2, 0]]]).reshape(-1)
-        total = torch.zeros(self.n_vertices, dtype=self.dtype, device=self.device).index_add(0, ends, lengths.repeat(2, 1).reshape(-1))
-        return total / torch.bincount(ends, minlength=self.n_vertices).clamp_min(1)
+        edges = self.edges
+        ends = gather_rows(self.vertices.detach(), edges)
+        weights = self.edge_topology.edge_face_count.to(self.dtype)
+        weighted = torch.linalg.vector_norm(ends[:, 1] - ends[:, 0], dim=1) * weights
+        del ends
+        flat = edges.T.reshape(-1)
+        zeros = torch.zeros(self.n_vertices, dtype=self.dtype, device=self.device)
+        total = zeros.index_add(0, flat, weighted.repeat(2))
+        count = zeros.index_add(0, flat, weights.repeat(2))
+        return total / count.clamp_min(1)
 
     @cached_property
     def mean_edge_length(self) -> float:
