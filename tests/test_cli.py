@@ -105,3 +105,31 @@ def test_every_command_has_help(capsys):
             main(command)
         assert exit_info.value.code == 0
     assert "MESH" in capsys.readouterr().out
+
+
+def test_cache_dir_keeps_the_eigenpairs_and_the_picture_says_how_many_lines(tmp_path, capsys):
+    cache = tmp_path / "cache"
+    arguments = ["demo", "--subdivisions", "5", "--k", "10", "--n", "3", "--cache-dir", str(cache), "--quiet"]
+    assert main(arguments + ["--out", str(tmp_path / "a.png")]) == 0
+    first = capsys.readouterr().out
+    assert f"eigenpairs cached in {cache}" in first
+    assert "4000 of 10242 flowlines, a random subset" in first
+    assert [p.name.endswith("-11.npz") for p in cache.iterdir()] == [True]
+    assert main(arguments + ["--out", ""]) == 0
+    assert "eigenpairs cached" in capsys.readouterr().out
+
+
+def test_cache_dir_on_a_file_is_one_line(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    status = main(["demo", "--subdivisions", "1", "--k", "5", "--cache-dir", str(blocker), "--out", "", "--quiet"])
+    error = capsys.readouterr().err
+    assert status == 2 and "--cache-dir" in error and "Traceback" not in error and len(error.strip().splitlines()) == 1
+
+
+def test_the_memory_limit_shrinks_the_basis_instead_of_refusing(tmp_path, capsys):
+    # 30 samples of 10242 vertices are 7.4 MB; 0.02 GB leaves the basis about 12 MB (about 50 blocks).
+    assert main(["demo", "--subdivisions", "5", "--field", "rot-z", "--t", "1", "--n", "30", "--max-memory", "0.02",
+                 "--out", "", "--quiet"]) == 0
+    summary = capsys.readouterr().out
+    assert "escaped flowlines: 0" in summary and "Krylov basis of at most" in summary

@@ -139,12 +139,12 @@ def _read_field(mesh, path):
     return v
 
 
-def _make_field(mesh, name, seed, k):
+def _make_field(mesh, name, seed, k, cache_dir=None):
     from . import fields
 
     try:
         if name == "lb":
-            return fields.random_lb_field(mesh, k=min(k, mesh.n_vertices - 2), seed=seed)
+            return fields.random_lb_field(mesh, k=min(k, mesh.n_vertices - 2), seed=seed, cache_dir=cache_dir)
         if name in ("grad-z", "rot-z"):
             z = mesh.vertices[:, 2]
             v = fields.gradient(mesh, z)
@@ -164,17 +164,29 @@ def _make_field(mesh, name, seed, k):
     except ValueError as error:
         hint = " (z is constant: a flat mesh in the xy plane has no grad-z; use --field lb)" if name in FIELDS[1:] else ""
         raise CommandError(f"--field {name}: {error}{hint}") from None
+    except OSError as error:
+        raise CommandError(f"--cache-dir {cache_dir}: cannot keep the eigenpairs there: {error.strerror or error}") from None
 
 
-def _check_memory(mesh, n, args):
-    from .expm.memory import SolveMemoryError, check_solve_memory
+def _solver_options(mesh, n, args):
+    """The exponential's options under --max-memory: the Krylov basis gets what the samples leave.
 
+    Raises a CommandError, before any work, when even a minimal basis does not fit.
+    """
+    from .expm.memory import MIN_BLOCKS, SolveMemoryError, check_solve_memory
+
+    limit = args.max_memory * 1e9
+    block = mesh.n_vertices * 3 * mesh.vertices.element_size()
+    options = {}
+    if args.method == "krylov":
+        options["max_memory"] = max(limit - n * block, (MIN_BLOCKS + 1) * block)
     try:
         check_solve_memory(mesh.n_vertices, 3, n, mesh.dtype, mesh.device, method=args.method,
-                           limit=args.max_memory * 1e9)
+                           options=options, limit=limit)
     except SolveMemoryError as error:
         raise CommandError(f"{error}; on the command line: a smaller --n or --t, or a larger --max-memory "
                            f"(now {args.max_memory:g} GB)") from None
+    return options
 
 
 def _plain_words(caught):
@@ -225,27 +237,35 @@ def _flow_and_render(mesh, args, mesh_label):
             raise CommandError(f"rendering needs matplotlib ({error}): pip install 'torchflow[viz]', or pass --out ''") from None
     t = args.t * mesh.characteristic_length
     n = default_sample_count(mesh, t) if args.n is None else args.n
-    _check_memory(mesh, n, args)
-    bar = _stages(["field", "exponential", "rendering"], args.quiet)
+    options = _solver_options(mesh, n, args)
+    field_stage = "field"
+    if args.field == "lb":
+        # The eigenpairs are the slow part on a large mesh (minutes at millions of vertices).
+        field_stage = f"field: {min(args.k, mesh.n_vertices - 2)} Laplace-Beltrami eigenpairs"
+    bar = _stages([field_stage, "exponential", "rendering"], args.quiet)
     clock = {}
     start = time.perf_counter()
-    v = _make_field(mesh, args.field, args.seed, args.k)
+    v = _make_field(mesh, args.field, args.seed, args.k, args.cache_dir)
     clock["field"] = time.perf_counter() - start
     _advance(bar, "exponential")
     start = time.perf_counter()
-    result = flowlines(mesh, v, t, n, method=args.method)
+    result = flowlines(mesh, v, t, n, method=args.method, **options)
     clock["flow"] = time.perf_counter() - start
     escaped = int(result.escaped.sum())
     usable = escaped < mesh.n_vertices
     _advance(bar, "rendering")
-    backend = None
+    picture = None
     if args.out and usable:
+        from .viz.render import DEFAULT_MAX_LINES
+
         start = time.perf_counter()
         with _writing("--out", args.out):
             image = render(mesh, result, face_values=fields.norm(mesh, v), path=args.out, title=mesh_label,
                            colorbar_title="|v|", camera=args.view, up_axis=args.up)
-        clock["render"] = time.perf_counter() - start
-        backend = image.backend
+        drawn = min(DEFAULT_MAX_LINES, mesh.n_vertices)
+        shown = f"all {drawn} flowlines" if drawn == mesh.n_vertices else (
+            f"{drawn} of {mesh.n_vertices} flowlines, a random subset")
+        picture = f"picture: {args.out} ({shown}; {image.backend} backend, {time.perf_counter() - start:.2f} s)"
     if args.save and usable:
         with _writing("--save", args.save):
             result.save(args.save)
@@ -255,22 +275,26 @@ def _flow_and_render(mesh, args, mesh_label):
     lines = [
         f"mesh: {mesh_label}: {mesh.n_vertices} vertices, {mesh.n_faces} faces, r_M = {mesh.characteristic_length:.4g}",
         *(f"note: {note}" for note in mesh.load_notes),
-        f"field: {args.field}, normalized to unit mean norm ({clock['field']:.2f} s)",
+        f"field: {args.field}, normalized to unit mean norm ({clock['field']:.2f} s"
+        + (f"; eigenpairs cached in {args.cache_dir}" if args.field == "lb" and args.cache_dir else
+           "; --cache-dir DIR keeps its eigenpairs for the next run" if args.field == "lb" else "") + ")",
         f"flow: t = {args.t:g} r_M = {t:.4g}, {result.n_samples} samples from every vertex ({clock['flow']:.2f} s)",
         f"solver: {info.method}, {info.matvecs} products with D_v"
         + (f", {info.accepted_steps} steps" if info.accepted_steps is not None else "")
-        + (f", estimated error {info.error_estimate:.1e}" if info.error_estimate is not None else ""),
+        + (f", estimated error {info.error_estimate:.1e}" if info.error_estimate is not None else "")
+        + (f"; Krylov basis of at most {info.krylov_m_max} blocks to fit --max-memory"
+           if (info.krylov_m_max_reason or "").startswith("memory") else ""),
         f"escaped flowlines: {escaped}"
         + (f" of {mesh.n_vertices} (NaN, or further than the field's speed allows: the flow blew up, typically on "
            "folded or very irregular triangles)" if escaped else ""),
     ]
-    return lines, usable, backend, clock
+    return lines, usable, picture
 
 
-def _report(lines, args, usable, backend, clock, caught):
+def _report(lines, args, usable, picture, caught):
     lines = lines + _plain_words(caught)
-    if usable and args.out:
-        lines.append(f"picture: {args.out} ({backend} backend, {clock['render']:.2f} s)")
+    if picture:
+        lines.append(picture)
     if usable and args.save:
         lines.append(f"flowlines saved: {args.save}")
     print("\n".join(lines))
@@ -282,8 +306,8 @@ def _run_flow(args, load_mesh, label, inputs):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         mesh = load_mesh()
-        lines, usable, backend, clock = _flow_and_render(mesh, args, label)
-    _report(lines, args, usable, backend, clock, caught)
+        lines, usable, picture = _flow_and_render(mesh, args, label)
+    _report(lines, args, usable, picture, caught)
     if not usable:
         print(f"torchflow {args.command}: error: every flowline escaped (NaN, or beyond the field's speed bound): "
               "nothing was written; try a smaller --t, another field, or repair the mesh", file=sys.stderr)
@@ -365,6 +389,8 @@ def _flow_options(parser, default_out):
     parser.add_argument("--save", type=Path, default=None, help="also save the flowlines (.npz, .ply, .obj or .vtk)")
     parser.add_argument("--view", choices=VIEWS, default="iso", help="camera of the picture (default: iso)")
     parser.add_argument("--up", choices=("z", "y"), default="z", help="the mesh's up axis, for the camera (default: z)")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="keep the lb field's eigenpairs in this folder between runs (keyed by a hash of the mesh)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
