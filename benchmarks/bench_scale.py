@@ -31,7 +31,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO)]
 
-LEVELS = {10242: 5, 40962: 6, 163842: 7, 655362: 8, 2621442: 9}
+LEVELS = {642: 3, 2562: 4, 10242: 5, 40962: 6, 163842: 7, 655362: 8, 2621442: 9}
+DEFAULT_SIZES = [10242, 40962, 163842, 655362, 2621442]
 STAGES = ["validate", "field", "pattern", "D_v", "exponential", "escape check"]
 LATER = ["new field, known mesh", "rendering", "saving"]
 
@@ -119,7 +120,7 @@ def _median_rows(runs):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", type=int, nargs="+", default=sorted(LEVELS), choices=sorted(LEVELS))
+    parser.add_argument("--sizes", type=int, nargs="+", default=DEFAULT_SIZES, choices=sorted(LEVELS))
     parser.add_argument("--repeats", type=int, default=3, help="fresh processes per size (medians)")
     parser.add_argument("--scipy-max", type=int, default=655362, help="largest |V| to run scipy on")
     parser.add_argument("--no-render", action="store_true")

@@ -16,16 +16,16 @@ torch runs on its default threads, VTK on one.
 """
 import argparse
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).resolve().parent)]
 from torchflow import Tracer, fields, meshes, trace  # noqa: E402
+
+from experiments.common import median_time  # noqa: E402
 
 RUNGE_KUTTA_4 = 4
 #: vtkStreamTracer's ReasonForTermination of a line that reached its maximum length.
@@ -35,12 +35,7 @@ VTK_OUT_OF_LENGTH = 4
 def timed(function, repeats):
     """Median wall time of ``repeats`` calls after one untimed warm-up, and the last result."""
     function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), result
+    return median_time(function, repeats)
 
 
 def rotation(points):

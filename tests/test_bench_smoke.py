@@ -28,3 +28,12 @@ def test_bench_trace_smallest_run():
     table = load("bench_trace").main(["--quick", "--sections", "24", "9", "--seeds", "4", "--steps", "0.5"])
     assert "| torchflow.trace" in table and "| VTK surface streamlines" in table
     assert "| 0/4 |" in table  # the tracer slides along the circles instead of stopping
+
+
+def test_bench_scale_smallest_run(tmp_path):
+    rows = load("bench_scale").main(["--sizes", "642", "--repeats", "1", "--scipy-max", "642", "--no-render",
+                                     "--out", str(tmp_path)])
+    assert rows[0]["n_vertices"] == 642 and rows[0]["scipy"] > 0
+    assert set(rows[0]["seconds"]) >= {"validate", "exponential", "escape check", "saving"}
+    assert "| 642 |" in (tmp_path / "bench_scale.md").read_text()
+    assert (tmp_path / "bench_scale.png").stat().st_size > 0
