@@ -324,3 +324,20 @@ def test_covariant_derivative_pattern_is_the_canonical_one_ring_csr(make):
     slot_rows = np.searchsorted(expected.indptr, build.slots.numpy(), side="right") - 1
     np.testing.assert_array_equal(slot_rows, rows)
     np.testing.assert_array_equal(expected.indices[build.slots.numpy()], cols)
+
+
+def test_import_leaves_the_warning_filters_alone_and_no_csr_notice_escapes():
+    """torch's beta notice is silenced where torchflow builds a CSR, not by a process-wide filter."""
+    import subprocess
+    import sys
+
+    script = (
+        "import warnings\n"
+        "import torchflow as tf\n"
+        "assert not any(f[1] is not None and 'Sparse CSR' in f[1].pattern for f in warnings.filters), warnings.filters\n"
+        "m = tf.meshes.icosphere(2)\n"
+        "v = tf.fields.normalize(m, tf.fields.rotate(m, tf.fields.gradient(m, m.vertices[:, 2])))[0]\n"
+        "tf.flowlines(m, v, 0.1, n=5)\n"
+    )
+    done = subprocess.run([sys.executable, "-W", "error::UserWarning", "-c", script], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr

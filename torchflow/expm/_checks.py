@@ -17,6 +17,8 @@ from typing import List, Optional
 
 import torch
 
+from ..operators._sparse import coo_to_csr, unchecked_csr
+
 SUPPORTED_DTYPES = (torch.float32, torch.float64, torch.complex64, torch.complex128)
 
 
@@ -34,7 +36,7 @@ class Operator:
     def __init__(self, A):
         if isinstance(A, torch.Tensor):
             if A.layout == torch.sparse_coo:
-                A = A.coalesce().to_sparse_csr()
+                A = coo_to_csr(A)
                 self.kind = "sparse"
             elif A.layout == torch.sparse_csr:
                 self.kind = "sparse"
@@ -186,7 +188,7 @@ def product_form(A):
         crow, col = A.crow_indices().to(torch.int32), A.col_indices().to(torch.int32)
     if A.values().is_complex():
         return SplitComplexCSR(crow, col, A.values().detach(), A.shape)
-    return torch.sparse_csr_tensor(crow, col, A.values().detach(), A.shape, check_invariants=False)
+    return unchecked_csr(crow, col, A.values().detach(), A.shape)
 
 
 class SplitComplexCSR:
@@ -200,7 +202,7 @@ class SplitComplexCSR:
     def __init__(self, crow, col, values, shape):
         values = values.clone()  # the values of a CSR have no real/imaginary views
         self.parts = [
-            (torch.sparse_csr_tensor(crow, col, part.contiguous(), shape, check_invariants=False), factor)
+            (unchecked_csr(crow, col, part.contiguous(), shape), factor)
             for part, factor in ((values.real, 1), (values.imag, 1j))
             if bool(part.ne(0).any())
         ]

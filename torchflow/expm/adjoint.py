@@ -60,6 +60,7 @@ import math
 import numpy as np
 import torch
 
+from ..operators._sparse import unchecked_csr
 from . import chebyshev, workspace
 from ._checks import Operator, trusted_problem
 from .krylov import Trajectory, expm_multiply_krylov
@@ -166,9 +167,9 @@ def _transposed_csr(A):
     """Aᴴ (Aᵀ for real A) of a CSR matrix as CSR with sorted indices (values copied once)."""
     pattern = _TransposedPattern.of(A)
     values = A.values()[pattern.order]
-    return torch.sparse_csr_tensor(
+    return unchecked_csr(
         pattern.transposed_crow, pattern.transposed_col, values.conj_physical() if values.is_complex() else values,
-        A.shape, check_invariants=False,
+        A.shape,
     )
 
 

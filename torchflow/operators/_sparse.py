@@ -1,5 +1,33 @@
 """Small helpers to build torch sparse CSR matrices from (row, col, value) triplets."""
+import contextlib
+import warnings
+
 import torch
+
+_CSR_NOTICE = "Sparse CSR tensor support is in beta"
+
+
+@contextlib.contextmanager
+def _without_csr_notice():
+    """Silence torch's one-time notice that CSR support is beta, here only (not process-wide).
+
+    The operations torchflow uses are stable; the host's own warning filters are left alone.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=_CSR_NOTICE, category=UserWarning)
+        yield
+
+
+def unchecked_csr(crow, col, values, shape):
+    """``torch.sparse_csr_tensor`` of a pattern known to be valid: no invariant checks, no beta notice."""
+    with _without_csr_notice():
+        return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
+
+
+def coo_to_csr(matrix):
+    """A sparse COO tensor as CSR (duplicates summed)."""
+    with _without_csr_notice():
+        return matrix.coalesce().to_sparse_csr()
 
 
 class _CSRFromValues(torch.autograd.Function):
@@ -8,7 +36,7 @@ class _CSRFromValues(torch.autograd.Function):
     @staticmethod
     def forward(ctx, values, crow, col, shape):
         ctx.save_for_backward(crow, col)
-        return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
+        return unchecked_csr(crow, col, values, shape)
 
     @staticmethod
     def backward(ctx, grad):
@@ -43,8 +71,7 @@ def csr_from_triplets(rows, cols, values, shape):
 
     ``values`` may require grad; the result is differentiable with respect to it.
     """
-    coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape, check_invariants=False).coalesce()
-    return coo.to_sparse_csr()
+    return coo_to_csr(torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape, check_invariants=False))
 
 
 def block_diagonal_csr(blocks):
@@ -53,14 +80,14 @@ def block_diagonal_csr(blocks):
     block = torch.arange(m, device=blocks.device).view(m, 1, 1)
     cols = (block * c + torch.arange(c, device=blocks.device).view(1, 1, c)).expand(m, r, c)
     crow = torch.arange(0, m * r * c + 1, c, device=blocks.device)
-    return torch.sparse_csr_tensor(crow, cols.reshape(-1), blocks.reshape(-1), (m * r, m * c), check_invariants=False)
+    return unchecked_csr(crow, cols.reshape(-1), blocks.reshape(-1), (m * r, m * c))
 
 
 def diagonal_csr(diagonal):
     """(n,) → sparse CSR n×n diagonal matrix."""
     n = diagonal.shape[0]
     index = torch.arange(n + 1, device=diagonal.device)
-    return torch.sparse_csr_tensor(index, index[:-1], diagonal, (n, n), check_invariants=False)
+    return unchecked_csr(index, index[:-1], diagonal, (n, n))
 
 
 def face_corner_csr(faces, values, n_vertices, *, transpose=False):
