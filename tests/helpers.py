@@ -1,4 +1,6 @@
-"""Test helpers: small generated meshes, random fields, and the real meshes of ../shared when present."""
+"""Test helpers: small generated meshes, random fields, the real meshes of ../shared when present,
+and the repository's own scripts (benchmarks, examples) loaded as modules."""
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -8,7 +10,17 @@ import trimesh
 
 from torchflow import TriMesh
 
-SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+REPOSITORY = Path(__file__).resolve().parents[1]
+SHARED_MESHES = REPOSITORY.parent / "shared" / "meshes"
+
+
+def load_script(relative_path):
+    """A script of this repository (e.g. ``"benchmarks/bench_expm.py"``) loaded as a module."""
+    path = REPOSITORY / relative_path
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def shared_mesh_path(name):

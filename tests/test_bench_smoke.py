@@ -1,15 +1,9 @@
 """The benchmarks' smallest runs: they must keep working (their numbers live in benchmarks/RESULTS.md)."""
-import importlib.util
-from pathlib import Path
-
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+from helpers import load_script
 
 
 def load(name):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCHMARKS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"benchmarks/{name}.py")
 
 
 def test_analytic_sphere_smallest_run(tmp_path):

@@ -1,16 +1,12 @@
 """Smoke test: the expm benchmark runs end to end on a tiny mesh and writes its outputs."""
-import importlib.util
-import os
-
 import pytest
+
+from helpers import load_script
 
 
 def test_bench_expm_quick(tmp_path):
     pytest.importorskip("matplotlib")
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "bench_expm.py")
-    spec = importlib.util.spec_from_file_location("bench_expm", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_script("benchmarks/bench_expm.py")
     rows = bench.main(["--quick", "--dtypes", "float64", "--out", str(tmp_path)])
     methods = {row["method"].split()[0] for row in rows}
     assert {"krylov", "taylor", "dopri5", "rk4", "scipy"} <= methods

@@ -1,13 +1,9 @@
 """bench_training's smallest run must keep working (its numbers live in benchmarks/RESULTS.md)."""
-import importlib.util
-from pathlib import Path
+from helpers import load_script
 
 
 def test_bench_training_smallest_run(tmp_path):
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_training.py"
-    spec = importlib.util.spec_from_file_location("bench_training", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("benchmarks/bench_training.py")
     out = tmp_path / "training.md"
     rows = module.main(["--quick", "--batches", "2", "--dtypes", "float64", "--repeats", "1", "--out", str(out)])
     assert {row["mode"] for row in rows} == {"loop", "block"}

@@ -1,12 +1,9 @@
 """Smoke tests of the chapter-6 experiment scripts: each runs its smallest version and writes its outputs."""
-import importlib.util
-from pathlib import Path
 
 import pytest
 
-from helpers import SHARED_MESHES
+from helpers import SHARED_MESHES, load_script
 
-EXPERIMENTS = Path(__file__).resolve().parents[1] / "benchmarks" / "experiments"
 
 # name -> (extra arguments that make the run smaller still, outputs, shared meshes it needs)
 CASES = {
@@ -23,10 +20,7 @@ CASES = {
 
 
 def load(name):
-    spec = importlib.util.spec_from_file_location(f"experiments_{name}", EXPERIMENTS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"benchmarks/experiments/{name}.py")
 
 
 @pytest.mark.parametrize("name", sorted(CASES))

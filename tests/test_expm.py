@@ -6,8 +6,6 @@ taken on a fine grid; and for "krylov"/"taylor" the reported estimate bounds the
 measured relative error up to ESTIMATE_FACTOR.
 """
 import functools
-import importlib.util
-import os
 
 import numpy as np
 import pytest
@@ -15,7 +13,7 @@ import scipy.linalg
 import scipy.sparse
 import torch
 
-from helpers import SHARED_MESHES, MatrixFree
+from helpers import SHARED_MESHES, MatrixFree, load_script
 from torchflow.expm import METHODS, ExpmInfo, expm_multiply
 
 SLACK = 2.0
@@ -337,11 +335,7 @@ def test_device_mismatch_is_reported():
 
 
 def _bench_module():
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "bench_expm.py")
-    spec = importlib.util.spec_from_file_location("bench_expm", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/bench_expm.py")
 
 
 def _mesh_cases():

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from helpers import load_script
 from torchflow import fields, flowlines, meshes
 from torchflow.nn import FaceField, Flow, PotentialField, SpectralField
 
@@ -122,13 +123,7 @@ def test_flow_backward_through_field_modules_float32_matches_float64(sphere, mak
 
 
 def test_learn_field_example_runs_quick(tmp_path):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "examples" / "learn_field.py"
-    spec = importlib.util.spec_from_file_location("learn_field", path)
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_script("examples/learn_field.py")
     error = example.main(["--quick", "--out", str(tmp_path)])
     assert (tmp_path / "learn_field.png").is_file()
     assert error < 1e-2
