@@ -12,7 +12,7 @@ import torch
 from helpers import MatrixFree
 from torchflow import fields, meshes
 from torchflow.expm import chebyshev, expm_multiply
-from torchflow.expm.adjoint import _transposed_csr
+from torchflow.expm.transpose import transposed_csr
 from torchflow.operators import CovariantDerivative, csr_tensor
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -84,7 +84,7 @@ def test_transposed_csr_through_its_pattern_cache(index_dtype):
         pattern = M.to_sparse_csr()
         A = torch.sparse_csr_tensor(pattern.crow_indices().to(index_dtype), pattern.col_indices().to(index_dtype),
                                     pattern.values(), M.shape, check_invariants=True)
-        transposed = _transposed_csr(A)
+        transposed = transposed_csr(A)
         assert torch.equal(transposed.to_dense(), M.T)
         assert torch.equal(transposed.col_indices(), M.T.to_sparse_csr().col_indices())
 
@@ -93,7 +93,7 @@ def test_transposed_csr_through_its_pattern_cache(index_dtype):
 def test_sparse_box_equals_the_dense_box(symmetric):
     dense = _sparse_with_pattern(_advection(), symmetric)
     A = dense.to_sparse_csr()
-    got = chebyshev.field_of_values_box(A, _transposed_csr(A))
+    got = chebyshev.field_of_values_box(A, transposed_csr(A))
     expected = chebyshev.field_of_values_box(dense, dense.T.contiguous())
     for field in ("real_low", "real_high", "imaginary"):
         assert getattr(got, field) == pytest.approx(getattr(expected, field), rel=1e-12, abs=1e-12)

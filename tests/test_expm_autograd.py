@@ -1,4 +1,4 @@
-"""Gradients of expm_multiply (the adjoint Function of torchflow.expm.adjoint), float64.
+"""Gradients of expm_multiply (the adjoint Function of torchflow.expm.function), float64.
 
 Both backward passes run: ``adjoint="solver"`` (the method's own adjoint: Krylov or
 quadrature) and ``adjoint="chebyshev"`` (torchflow.expm.chebyshev; its own identities are
@@ -15,7 +15,7 @@ import torch
 from helpers import MatrixFree
 from torchflow import fields, flowlines, meshes
 from torchflow.expm import METHODS, expm_multiply
-from torchflow.expm.adjoint import quadrature_rule
+from torchflow.expm.quadrature_gradient import quadrature_rule
 from torchflow.operators import CovariantDerivative, csr_tensor
 
 TOL = 1e-12

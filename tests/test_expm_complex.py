@@ -76,7 +76,12 @@ def test_real_against_complex_is_promoted_as_in_scipy(a_dtype, b_dtype, expected
         operator.dtype = a_dtype  # a declared dtype: the operator keeps it
     X = expm_multiply(operator, B, [0.5, 1.0], small="krylov")
     assert X.dtype == expected
-    assert _relative_error(X, _reference(A, B, [0.5, 1.0])) <= REACHED[expected]
+    reached = REACHED[expected]
+    if kind == "free":
+        # A matrix-free operator applies A in its own dtype, so its products round at that
+        # precision (complex64 A, float64 B: complex128 blocks, complex64 products).
+        reached = max(reached, 20 * torch.finfo(a_dtype).eps)
+    assert _relative_error(X, _reference(A, B, [0.5, 1.0])) <= reached
     assert expected == torch.promote_types(a_dtype, b_dtype)
 
 

@@ -3,74 +3,49 @@ r"""exp(tA) · B on a time grid: ``expm_multiply`` and its method registry.
     X(t_i) = exp(t_i A) B,   i.e. the solution of dX/dt = A X, X(0) = B, at every t_i,
 
 for sparse (CSR/COO), dense or matrix-free A of size n × n and B of shape (n,) or (n, k),
-real or complex (float32/64, complex64/128; a real operand meeting a complex one is
-promoted, as in scipy), B dense or torch sparse (made dense once).
+real or complex (float32/64, complex64/128), B dense or torch sparse (made dense once).
 
-``METHODS`` maps names to solvers, like torchdiffeq's ``SOLVERS``:
+``METHODS`` maps names to :class:`~.method.Method` objects, like torchdiffeq's ``SOLVERS``
+(the protocol a method follows is in :mod:`.method`):
 
 * ``"krylov"`` (default): adaptive Arnoldi steps with dense output (:mod:`.krylov`);
 * ``"taylor"``: truncated Taylor series after Al-Mohy & Higham (:mod:`.taylor`);
 * ``"ode"``: torchdiffeq ``odeint`` on dX/dt = A X, the independent cross-check (:mod:`.ode`);
 * ``"dense"``: ``torch.linalg.matrix_exp``, small n only (:mod:`.dense`).
 
-Gradients
----------
-When grad mode is on and A, B or a tensor t requires grad, the call runs through a
-``torch.autograd.Function`` (:mod:`.adjoint`): the forward is the chosen method, untaped,
-and the backward is an adjoint, with gradients G_i of the outputs:
+Gradients reach A's values (CSR: on its pattern), a dense A, B and a tensor t through a
+``torch.autograd.Function`` (:mod:`.function`) whose backward is an adjoint:
 
-* B: ∂B = Σ_i exp(t_i Aᵀ) G_i;  t: ∂t_i = ⟨G_i, A X(t_i)⟩;
-* A: ∂A = Σ_i ∫_0^{t_i} exp((t_i − s)Aᵀ) G_i X(s)ᵀ ds. A sparse CSR (or COO) A gets its
-  gradient on its own pattern only (nnz values, never an n × n matrix); a dense A a
-  dense gradient; a matrix-free operator none (gradients reach B and t only; Aᵀ is
-  applied as the vector–Jacobian product of its ``matmul``).
+* ∂B = Σ_i exp(t_i Aᵀ) G_i;  ∂t_i = ⟨G_i, A X(t_i)⟩;
+* ∂A = Σ_i ∫_0^{t_i} exp((t_i − s)Aᵀ) G_i X(s)ᵀ ds.
 
-Two backward passes (``adjoint=``):
-
-* ``"solver"``: the same grid problem on Aᵀ, solved with the forward's method, tol and
-  options from the last time back to 0, injecting each G_i at its time: one solve from
-  every output with a nonzero gradient down to the previous one. With ``"krylov"`` the
-  integral for ∂A is exact on the Krylov bases of the forward and of the adjoint solves
-  (one small Van Loan exponential per piece); the other methods use Gauss–Legendre
-  quadrature per grid interval, of an order chosen from ‖A‖·Δt so that it meets tol.
-  A loss on the last output alone costs about one forward solve more (backward ≈ 2×
-  forward at |V| = 163842); a loss on all of 30 outputs 29 short solves (≈ 4–7×).
-* ``"chebyshev"`` (:mod:`.chebyshev`): the exact gradient of a Chebyshev approximant
-  p_t(A) ≈ exp(tA), planned on a Gershgorin box around the field of values of A so
-  that ‖p_t(A) − exp(tA)‖ ≤ tol, evaluated backwards by the transposed three-term
-  recurrence: 2d products (on D_v d ≈ 1.8–2.5× the forward's Krylov size) whatever the
-  number of outputs with a gradient. Stored A (sparse or dense) only.
-* ``"auto"`` (default): ``"chebyshev"`` where it is expected to be cheaper (several
-  outputs carry a gradient, d ≤ ``chebyshev.DEGREE_MAX``), else ``"solver"``. The
-  backward writes which one ran into ``info.adjoint``.
-
-At |V| = 163842 with a loss on all 30 outputs the default backward takes about 2.5×
-the forward (benchmarks/RESULTS.md). For a CSR A built from a values tensor, build it
-with ``torchflow.operators.csr_tensor`` (as ``CovariantDerivative`` does): torch's own
-``sparse_csr_tensor`` differentiates through a dense n × n matrix. Under autograd a
-``"krylov"`` forward keeps its last basis per sweep until the backward. Only first
-derivatives: backward with ``create_graph=True`` (double backward) raises a RuntimeError.
+How each is computed, and what it costs, is in docs/EXPM.md.
 """
 import math
 import warnings
 
 import torch
 
-from ._checks import default_tol, make_problem
-from .adjoint import ADJOINTS, differentiable_solve, requires_grad
 from .dense import MAX_DENSE_SIZE, expm_multiply_dense, preferred
+from .function import ADJOINTS, differentiable_solve, requires_grad
 from .info import ExpmInfo
 from .krylov import expm_multiply_krylov
 from .memory import SolveMemoryError, check_solve_memory
+from .method import Method
 from .ode import expm_multiply_ode
+from .problem import default_tol, make_problem
 from .taylor import expm_multiply_taylor
+from .trajectory import Trajectory
 from .workspace import release_workspace
 
 METHODS = {
-    "krylov": expm_multiply_krylov,
-    "taylor": expm_multiply_taylor,
-    "ode": expm_multiply_ode,
-    "dense": expm_multiply_dense,
+    method.name: method
+    for method in (
+        Method("krylov", expm_multiply_krylov, trajectory=Trajectory),
+        Method("taylor", expm_multiply_taylor),
+        Method("ode", expm_multiply_ode),
+        Method("dense", expm_multiply_dense),
+    )
 }
 
 
@@ -175,20 +150,20 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
     tolerance = default_tol(problem.dtype, tol)
     if problem.dtype.is_complex and adjoint == "chebyshev":
         raise ValueError("adjoint='chebyshev' supports real A and B only; use adjoint='solver' (or 'auto')")
-    solver, chosen = METHODS[method], None
+    chosen_method, chosen = METHODS[method], None
     if method == "krylov":
         small = options.pop("small", "auto")
         if small not in ("auto", "krylov"):
             raise ValueError(f"small must be 'auto' or 'krylov', got {small!r}")
         chosen = preferred(problem, tolerance) if small == "auto" and not options else None
         if chosen is not None:
-            solver = expm_multiply_dense
+            chosen_method = METHODS["dense"]
     if requires_grad(problem, t):
         if out is not None:
             raise ValueError("out= cannot be used when A, B or t require grad (the result would not be differentiable)")
-        result, info = differentiable_solve(solver, problem, t, tolerance, options, adjoint)
+        result, info = differentiable_solve(chosen_method, problem, t, tolerance, options, adjoint)
     else:
-        result, info = solver(problem, tolerance, **options)
+        result, info = chosen_method.solve(problem, tolerance, **options)
     info.chosen = chosen
     # One reduction instead of an elementwise test: the sum is finite iff every entry is
     # (short of entries near the largest float, which count as an overflow too).
@@ -213,6 +188,6 @@ class ExpmOverflowWarning(RuntimeWarning):
 
 
 __all__ = [
-    "METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "ExpmOverflowWarning", "SolveMemoryError", "expm_multiply",
-    "release_workspace",
+    "METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "ExpmOverflowWarning", "Method", "SolveMemoryError", "default_tol",
+    "expm_multiply", "release_workspace",
 ]

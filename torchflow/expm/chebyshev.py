@@ -49,6 +49,7 @@ import numpy as np
 import scipy.special
 import torch
 
+from ..operators._sparse import csr_rows
 from . import workspace
 
 CROUZEIX = 1 + math.sqrt(2)
@@ -99,9 +100,7 @@ def field_of_values_box(A, transposed):
         if torch.equal(A.crow_indices(), transposed.crow_indices()) and torch.equal(
             A.col_indices(), transposed.col_indices()
         ):
-            crow = A.crow_indices()
-            rows = torch.repeat_interleave(torch.arange(n, device=crow.device), crow[1:] - crow[:-1])
-            pattern = torch.stack([rows, A.col_indices()])
+            pattern = torch.stack([csr_rows(A.crow_indices()), A.col_indices()])
             symmetric = (pattern, (A.values() + transposed.values()) / 2)
             skew = (pattern, (A.values() - transposed.values()) / 2)
         else:
@@ -265,7 +264,7 @@ def chebyshev_adjoint(adjoint, chebyshev, B, G, times):
 
     Parameters
     ----------
-    adjoint : adjoint._Adjoint
+    adjoint : AdjointOperator
         A, Aᵀ (stored: CSR or dense) and the ∂A accumulator (if ``adjoint.with_matrix``).
     chebyshev : ChebyshevPlan
     B : (n, k) tensor

@@ -1,4 +1,4 @@
-"""Reusable buffers for the Krylov bases of :func:`~torchflow.expm.expm_multiply`.
+"""What ``expm_multiply`` keeps between calls: pooled buffers and the last transposed pattern.
 
 On the CPU a fresh tensor of hundreds of MB costs a page fault per page on first touch:
 about 45 ms for the 177 MB basis at |V| = 163842 (3 columns, 44 blocks), a fifth of a
@@ -8,11 +8,18 @@ therefore reuse buffers: a call takes the smallest pooled buffer that is large e
 or a new one, and hands it back when done. The pool keeps at most ``CAPACITY`` buffers
 per (dtype, device) between calls, the largest ones; :func:`release_workspace` frees
 them. On CUDA the caching allocator does the same already and the pool changes nothing.
+
+The adjoint of a CSR A needs the pattern of Aᵀ; a training loop or a benchmark calls
+again with new values on the same pattern (``CovariantDerivative`` reuses its indices),
+so the last pattern's transpose is kept too (:func:`for_pattern`), and a hit, checked by
+comparing the indices, turns a sort into one gather. :func:`release_workspace` drops
+everything kept here (a mesh's own operators are kept on the mesh, ``TriMesh.cache``).
 """
 import torch
 
 CAPACITY = 3
 _POOL = {}
+_PATTERN = {}
 
 
 def take(numel, dtype, device, replace=False):
@@ -40,6 +47,18 @@ def give(buffer):
     del held[CAPACITY:]
 
 
+def for_pattern(crow, col, build):
+    """``build()`` for the CSR pattern (crow, col), or what it gave last time for the same pattern."""
+    last = _PATTERN.get("last")
+    if not (
+        last is not None and last[0].shape == crow.shape and last[1].shape == col.shape
+        and last[0].device == crow.device and torch.equal(last[0], crow) and torch.equal(last[1], col)
+    ):
+        last = _PATTERN["last"] = (crow, col, build())
+    return last[2]
+
+
 def release_workspace():
-    """Free the pooled buffers."""
+    """Free the pooled buffers and the kept pattern."""
     _POOL.clear()
+    _PATTERN.clear()

@@ -19,7 +19,7 @@ import math
 import torch
 
 from ..expm import expm_multiply
-from ..expm._checks import default_tol
+from ..expm import default_tol
 from ..flowlines import default_sample_count
 from ..mesh import TriMesh
 from ..operators import CovariantDerivative, csr_tensor

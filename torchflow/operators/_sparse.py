@@ -44,8 +44,12 @@ class _CSRFromValues(torch.autograd.Function):
         same_pattern = grad.layout == torch.sparse_csr and torch.equal(grad.crow_indices(), crow)
         if same_pattern and torch.equal(grad.col_indices(), col):
             return grad.values(), None, None, None
-        rows = torch.repeat_interleave(torch.arange(len(crow) - 1, device=crow.device), crow[1:] - crow[:-1])
-        return grad.to_dense()[rows, col], None, None, None
+        return grad.to_dense()[csr_rows(crow), col], None, None, None
+
+
+def csr_rows(crow):
+    """(nnz,) long: the row of every stored entry of a CSR with row pointers ``crow`` (|rows| + 1,)."""
+    return torch.repeat_interleave(torch.arange(len(crow) - 1, device=crow.device), (crow[1:] - crow[:-1]).long())
 
 
 def csr_tensor(crow, col, values, shape):

@@ -1,4 +1,4 @@
-"""Validation of (A, B, t) and the common problem description every method solves.
+"""The data model of a call: validation of (A, B, t) into the Problem every method solves.
 
 Every method receives a :class:`Problem`: ``A`` wrapped as a counting :class:`Operator`,
 ``B`` as an (n, k) matrix, and the time grid split into at most two *sweeps* that start
@@ -17,7 +17,7 @@ from typing import List, Optional
 
 import torch
 
-from ..operators._sparse import coo_to_csr, unchecked_csr
+from ..operators._sparse import coo_to_csr, csr_rows, unchecked_csr
 
 SUPPORTED_DTYPES = (torch.float32, torch.float64, torch.complex64, torch.complex128)
 
@@ -136,8 +136,7 @@ class Operator:
     def _coordinates(self):
         """(rows, cols, values) of the stored entries of a sparse CSR A."""
         crow = self.A.crow_indices()
-        rows = torch.repeat_interleave(torch.arange(self.n, device=crow.device), crow[1:] - crow[:-1])
-        return rows, self.A.col_indices(), self.A.values()
+        return csr_rows(crow), self.A.col_indices(), self.A.values()
 
     def trace(self):
         """tr(A) as a 0-d tensor, or None for a matrix-free operator."""
