@@ -1,13 +1,14 @@
 """Learning through the flow: recover a hidden v_LB field from its flowlines.
 
-A field v* = Σ_k α*_k grad φ_k + β*_k J grad φ_k (normalized, k Laplace–Beltrami
-eigenfunctions) on the Stanford bunny moves every vertex along its flowline; only those
+A field v* = Σ_k α*_k grad φ_k + β*_k J grad φ_k (k Laplace–Beltrami eigenfunctions)
+on the Stanford bunny moves every vertex along its flowline; only those
 samples X*(t_i) = exp(t_i D_v*) X are observed. A ``SpectralField`` started from random
 coefficients is fitted by L-BFGS to the mean squared distance between its flowlines
 (``Flow``) and the observed ones: every gradient goes through ``expm_multiply``'s adjoint.
 
-v_LB is normalized to mean norm 1, so the flowlines fix the direction of (α, β), not its
-length: the reported error compares the unit coefficient vectors.
+The field is not normalized (``normalized=False``): a normalized v_LB is the same field
+for every length of (α, β), a flat direction of the loss on which L-BFGS takes huge
+steps and stalls. Unnormalized, the flowlines fix (α, β) itself.
 
     python examples/learn_field.py [--k 12] [--out examples/out] [--quick]
 """
@@ -29,17 +30,23 @@ SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 
 
 def load_mesh(quick):
-    """The bunny from ../shared/meshes, or an icosphere when absent (or with --quick)."""
+    """The bunny from ../shared/meshes, or an ellipsoid when absent (or with --quick).
+
+    An ellipsoid with three different axes rather than a sphere: the sphere's
+    Laplace–Beltrami eigenvalues are repeated, so which eigenfunctions span a truncated
+    basis (and hence the field to learn) would depend on the eigensolver's rounding.
+    """
     path = SHARED_MESHES / "bunny.obj"
     if quick or not path.is_file():
-        return tf.meshes.icosphere(2 if quick else 3), "icosphere"
+        sphere = tf.meshes.icosphere(2 if quick else 3)
+        axes = torch.tensor([1.0, 0.8, 0.6], dtype=sphere.dtype)
+        return sphere.with_vertices(sphere.vertices * axes), "ellipsoid"
     return tf.TriMesh.load(path), "bunny"
 
 
 def coefficients(field):
-    """(2k,) unit vector of the concatenated (α, β)."""
-    c = torch.cat([field.alpha, field.beta]).detach()
-    return c / c.norm()
+    """(2k,): the concatenated (α, β)."""
+    return torch.cat([field.alpha, field.beta]).detach()
 
 
 def main(argv=None):
@@ -56,11 +63,11 @@ def main(argv=None):
     t = 0.2 * mesh.characteristic_length
     flow = Flow(mesh, t, 10)
     generator = torch.Generator().manual_seed(0)
-    truth = SpectralField(mesh, k, alpha=torch.rand(k, generator=generator, dtype=torch.float64) - 0.5,
+    truth = SpectralField(mesh, k, normalized=False, alpha=torch.rand(k, generator=generator, dtype=torch.float64) - 0.5,
                           beta=torch.rand(k, generator=generator, dtype=torch.float64) - 0.5)
     with torch.no_grad():
         observed = flow(truth())
-    model = SpectralField(mesh, k, alpha=torch.rand(k, generator=generator, dtype=torch.float64) - 0.5,
+    model = SpectralField(mesh, k, normalized=False, alpha=torch.rand(k, generator=generator, dtype=torch.float64) - 0.5,
                           beta=torch.rand(k, generator=generator, dtype=torch.float64) - 0.5)
     scale = mesh.characteristic_length**2
     print(f"{name}: {mesh.n_vertices} vertices, k = {k}, {flow.times.numel()} samples over t = 0.2 r_M")
@@ -83,7 +90,7 @@ def main(argv=None):
         if iteration % 10 == 0 or iteration == iterations - 1:
             print(f"  iteration {iteration:3d}: loss {losses[-1]:.3e}")
     elapsed = time.perf_counter() - start
-    error = float((coefficients(model) - coefficients(truth)).norm())
+    error = float((coefficients(model) - coefficients(truth)).norm() / coefficients(truth).norm())
     print(f"{iterations} L-BFGS iterations in {elapsed:.1f} s; coefficient error |c - c*| / |c*| = {error:.2e}")
 
     with torch.no_grad():
@@ -96,7 +103,7 @@ def main(argv=None):
     axes[0].set(title="loss (mean squared flowline distance / r_M²)", xlabel="L-BFGS iteration")
     axes[1].scatter(coefficients(truth), coefficients(model))
     axes[1].plot([-1, 1], [-1, 1], color="grey", lw=0.5)
-    axes[1].set(title=f"(α, β) / |(α, β)|: error {error:.1e}", xlabel="true", ylabel="recovered",
+    axes[1].set(title=f"(α, β): relative error {error:.1e}", xlabel="true", ylabel="recovered",
                 xlim=(-0.7, 0.7), ylim=(-0.7, 0.7))
     for axis, image, title in zip(axes[2:], images, ("true |v|", "recovered |v|")):
         axis.imshow(image)

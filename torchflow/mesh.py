@@ -3,13 +3,13 @@
 A :class:`TriMesh` holds vertex positions X (|V|×3, float32 or float64) and faces
 F (|F|×3, long, counter-clockwise seen from outside). Everything derived from them
 (normals, areas, edges, boundary, components) is computed once, on the mesh's device
-and dtype, and cached on the object. Meshes are treated as immutable: ``.to()``,
-``.with_vertices()`` and ``.repair()`` return new meshes.
+and dtype, and kept in the mesh's one cache (``mesh.cache``, :mod:`torchflow.mesh_cache`).
+Meshes are treated as immutable: ``.to()``, ``.with_vertices()`` and ``.repair()``
+return new meshes.
 """
 from __future__ import annotations
 
 import math
-from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +17,7 @@ import torch
 
 from . import topology
 from ._gather import gather_rows
+from .mesh_cache import MeshCache, derived
 from .validation import MeshError, check_mesh, repair_mesh
 
 _FLOAT_DTYPES = (torch.float32, torch.float64)
@@ -114,11 +115,11 @@ class TriMesh:
             device = _available_device(device)
         self.vertices = _as_vertex_tensor(vertices, dtype, device)
         self.faces = _as_face_tensor(faces, self.vertices.device)
-        #: Operators precomputed for this mesh (e.g. the D_v pattern), keyed by name.
-        self.cache = {}
+        #: Everything computed for this mesh and kept with it (:class:`~torchflow.mesh_cache.MeshCache`).
+        self.cache = MeshCache()
         if validate:
             # The edge table validation builds is the one the mesh keeps (see edge_topology).
-            self.__dict__["edge_topology"] = check_mesh(self.vertices, self.faces)
+            self.cache.put("edge_topology", check_mesh(self.vertices, self.faces))
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -233,34 +234,34 @@ class TriMesh:
         """(|F|, 3, 3): positions of the three corners of each face."""
         return gather_rows(self.vertices, self.faces)
 
-    @cached_property
+    @derived
     def _face_cross(self):
         p = self.face_corners
         return torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
 
-    @cached_property
+    @derived
     def face_areas(self):
         """(|F|,): triangle areas A_F."""
         return 0.5 * torch.linalg.vector_norm(self._face_cross, dim=1)
 
-    @cached_property
+    @derived
     def face_normals(self):
         """(|F|, 3): unit normals N, oriented by the counter-clockwise corner order."""
         return self._face_cross / (2.0 * self.face_areas).unsqueeze(1)
 
-    @cached_property
+    @derived
     def hat_gradients(self):
         """(|F|, 3, 3): gradient ∇φ_a of each corner's hat function on each face, [f, a, coordinate]."""
         from .operators.grad import hat_gradients
 
         return hat_gradients(self.vertices, self.faces)
 
-    @cached_property
+    @derived
     def face_centroids(self):
         """(|F|, 3): centroids of the faces."""
         return self.face_corners.mean(dim=1)
 
-    @cached_property
+    @derived
     def vertex_areas(self):
         """(|V|,): barycentric vertex areas A_V(i) = (1/3) Σ_{f ∋ i} A_F(f) (0 if unreferenced)."""
         third = (self.face_areas / 3.0).unsqueeze(1).expand(-1, 3)
@@ -268,29 +269,29 @@ class TriMesh:
             0, self.faces.reshape(-1), third.reshape(-1)
         )
 
-    @cached_property
+    @derived
     def total_area(self):
         """Scalar tensor: A_M = Σ_f A_F(f)."""
         return self.face_areas.sum()
 
-    @cached_property
+    @derived
     def characteristic_length(self) -> float:
         """r_M = sqrt(A_M / 4π), the radius of the sphere with the mesh's area (a float)."""
         return math.sqrt(float(self.total_area) / (4.0 * math.pi))
 
-    @cached_property
+    @derived
     def bbox_diagonal(self) -> float:
         extent = self.vertices.detach().amax(0) - self.vertices.detach().amin(0)
         return float(torch.linalg.vector_norm(extent))
 
-    @cached_property
+    @derived
     def edge_lengths(self):
         """(|E|,): lengths of the unique edges, in the order of :attr:`edges`."""
         e = self.edges
         ends = gather_rows(self.vertices, e)
         return torch.linalg.vector_norm(ends[:, 1] - ends[:, 0], dim=1)
 
-    @cached_property
+    @derived
     def local_edge_lengths(self):
         """(|V|,): mean length of the edges at each vertex (0 for unreferenced vertices).
 
@@ -309,12 +310,12 @@ class TriMesh:
         count = zeros.index_add(0, flat, weights.repeat(2))
         return total / count.clamp_min(1)
 
-    @cached_property
+    @derived
     def mean_edge_length(self) -> float:
         return float(self.edge_lengths.detach().mean())
 
     # ------------------------------------------------------------------ topology
-    @cached_property
+    @derived
     def edge_topology(self):
         """The edge tables (:class:`torchflow.topology.EdgeTopology`): edges, face edges, counts."""
         return topology.edge_topology(self.faces)
@@ -329,17 +330,17 @@ class TriMesh:
         """(|F|, 3) long: edge index of the half-edge ``faces[f, a] → faces[f, (a+1) % 3]``."""
         return self.edge_topology.face_edges
 
-    @cached_property
+    @derived
     def face_adjacency(self):
         """(P, 2) long: pairs of faces that share an edge."""
         return topology.face_adjacency(self.faces, topology=self.edge_topology)
 
-    @cached_property
+    @derived
     def boundary_edges(self):
         """(B, 2) long: edges used by one face only, oriented as in that face."""
         return topology.boundary_edges(self.faces, topology=self.edge_topology)
 
-    @cached_property
+    @derived
     def boundary_loops(self):
         """list of 1-D long tensors: the boundary loops' vertices in order."""
         return topology.boundary_loops(self.faces, topology=self.edge_topology)
@@ -349,12 +350,12 @@ class TriMesh:
         """True when every edge has two faces (no boundary)."""
         return self.boundary_edges.shape[0] == 0
 
-    @cached_property
+    @derived
     def euler_characteristic(self) -> int:
         """χ = V_referenced − E + F."""
         return topology.euler_characteristic(self.faces, self.n_vertices, topology=self.edge_topology)
 
-    @cached_property
+    @derived
     def _components(self):
         return topology.connected_components(self.faces, self.n_vertices, topology=self.edge_topology)
 

@@ -12,7 +12,6 @@ normalized to unit area-weighted mean norm (the constant φ_0 is skipped: its gr
 vanishes).
 """
 import hashlib
-import weakref
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +23,6 @@ from .._files import atomic_open
 from ..operators import cotan_laplacian
 from ..operators._sparse import to_scipy
 from .basic import gradient, normalize
-
-_EIGEN_CACHE = weakref.WeakKeyDictionary()
 
 
 def mesh_hash(mesh):
@@ -100,11 +97,11 @@ def laplace_beltrami_eigenpairs(mesh, k, *, cache_dir=None):
     -------
     eigenvalues : (k+1,) tensor, ascending, eigenvalues[0] ≈ 0
     eigenvectors : (|V|, k+1) tensor, A_V-orthonormal
-    Cached per mesh: a second call with the same or a smaller k costs nothing.
+    Kept in ``mesh.cache`` (``"lb_eigenpairs"``): a second call with the same or a smaller k costs nothing.
     """
     if k < 1 or k + 1 >= mesh.n_vertices:
         raise ValueError(f"k must be between 1 and |V| - 2 = {mesh.n_vertices - 2}, got {k}")
-    cached = _EIGEN_CACHE.get(mesh)
+    cached = mesh.cache.peek("lb_eigenpairs")
     if cached is None or cached[0].shape[0] < k + 1:
         key = None if cache_dir is None else mesh_hash(mesh)
         stored = None if key is None else _read_cached(cache_dir, key, k + 1)
@@ -117,7 +114,7 @@ def laplace_beltrami_eigenpairs(mesh, k, *, cache_dir=None):
             torch.from_numpy(values).to(mesh.device, mesh.dtype),
             torch.from_numpy(vectors).to(mesh.device, mesh.dtype),
         )
-        _EIGEN_CACHE[mesh] = cached
+        mesh.cache.put("lb_eigenpairs", cached)
     return cached[0][: k + 1], cached[1][:, : k + 1]
 
 

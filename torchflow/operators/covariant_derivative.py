@@ -107,9 +107,7 @@ class CovariantDerivative:
     @classmethod
     def of(cls, mesh):
         """The builder cached on ``mesh`` (made on first use), so the pattern is computed once per mesh."""
-        if "covariant_derivative" not in mesh.cache:
-            mesh.cache["covariant_derivative"] = cls(mesh)
-        return mesh.cache["covariant_derivative"]
+        return mesh.cache.get("covariant_derivative", lambda: cls(mesh))
 
     @property
     def nnz(self) -> int:
