@@ -326,7 +326,7 @@ def test_title_gets_its_own_band(sphere):
 
 
 def test_line_colours_show_direction():
-    from torchflow.viz.render import line_colors
+    from torchflow.viz.colors import line_colors
 
     times = np.linspace(0, 1, 9)
     plain = line_colors(times, None, over_face_colors=False)

@@ -14,6 +14,15 @@ from . import nn  # after the package it builds on
 
 __version__ = "0.1.0"
 
+
+def __getattr__(name):
+    # viz needs matplotlib (and pyvista, when present): imported on first use only.
+    if name == "viz":
+        import importlib
+
+        return importlib.import_module(".viz", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 __all__ = [
     "CovariantDerivative",
     "FlowlineEscapeWarning",
@@ -32,4 +41,5 @@ __all__ = [
     "nn",
     "operators",
     "trace",
+    "viz",
 ]

@@ -1,76 +1,18 @@
-"""Face-walking tracer for piecewise-constant tangent fields, sliding along edges (Filippov).
+r"""Face-walking tracer for piecewise-constant tangent fields, sliding along edges (Filippov).
 
-Algorithm
----------
-A face field v is constant on each triangle, so its integral curves are exact polylines: inside
-face f the path is the straight segment p + τ v_f until it reaches an edge, where it continues in
-the neighbouring face from the same point (its barycentric coordinates on the shared edge are
-copied to the matching corners of the new face). Time is the field's own parameter, |v_f| is the
-speed: a segment of length ℓ in face f takes ℓ / |v_f|.
+A face field v (|F|, 3) is constant on each triangle, so its integral curves are exact
+polylines: inside face f the path is p + τ v_f until it reaches an edge, then it goes on
+in the neighbour from the same point; |v_f| is the speed. Where both faces' fields push
+onto their shared edge the path slides along it with the Filippov velocity
 
-Where the fields of both faces push onto their shared edge the discrete field is discontinuous and
-has no classical solution there; the path follows the Filippov solution and *slides* along the
-edge with the convex combination of the two face velocities that is parallel to it,
+    w = (p_g v_f + p_f v_g) / (p_f + p_g),   p_f, p_g > 0 the speeds onto the edge.
 
-    w = (p_g v_f + p_f v_g) / (p_f + p_g),
-
-p_f, p_g > 0 being the speeds at which v_f and v_g push onto the edge (normal to it, each in its
-own face). The fields are constant along the edge, so a sliding path runs to the edge's end (or a
-limit); time and length along it follow |w|.
-
-Motion is computed in barycentric coordinates. Moving with velocity w, corner a's coordinate
-changes at the rate r_a = ⟨∇φ_a, w⟩ (r sums to 0), so the exit time is
-τ = min over {a : r_a < 0} of b_a / (−r_a) and the path leaves through the edge opposite the
-minimising corner. Exit coordinates are set to exactly 0, which is what lets the next step tell
-"on an edge" or "on a vertex" apart from "inside" without tolerances.
-
-All seeds advance together, vectorised over the seeds still running; the Python loop runs over
-steps (one host sync per step, for the set of running seeds). Nothing leaves the device.
-
-Which rule runs where
----------------------
-* **Inside a face**: the straight segment along v_f.
-* **On an edge**: cross it if the current face's field points out across it and the neighbour's
-  does not point back; slide along it (w above) if both push onto it; stop (``"sink"``) if both
-  push onto it with no component along it (w = 0: every point of the edge is at rest).
-* **On a vertex**: enter a face whose wedge contains its own field; else slide along an edge whose
-  sliding velocity leaves the vertex; stop otherwise (no direction leaves the vertex).
-
-Degenerate cases, and the choice made for each
-----------------------------------------------
-* **Rates within rounding of 0.** A rate whose cosine |⟨∇φ_a, w⟩| / (|∇φ_a| |w|) is below
-  ``128·eps`` is set to 0: the field is parallel to that edge. Without this a path running along
-  an edge (or a field parallel to an edge on both sides, as J grad z on a cylinder's horizontal
-  edges) would ping-pong across it or stop as a false sink.
-* **Point on an edge** (one barycentric coordinate 0; seeds given so, or after a crossing). If the
-  field of the current face points out across that edge the path crosses at once, with no segment.
-  If the neighbour's field also points out across the edge (the field points *into* the edge from
-  both sides) the path slides along the edge, in the face it was reached in, or stops (``"sink"``)
-  where the sliding speed is within rounding (``128·eps`` of the faces' speeds) of 0. A field
-  parallel to the edge makes the path run along it.
-* **Point on a vertex** (two coordinates 0: vertex seeds, or a path hitting a vertex). The path
-  continues in the face around the vertex whose corner wedge contains that face's own field, i.e.
-  whose field leaves the vertex and points into the face (both other corners' rates ≥ 0). Because
-  the field is discontinuous several faces may qualify; the one whose field is farthest from the
-  wedge's sides (largest smallest cosine to the two inward edge normals) wins, ties to the first
-  in face order. If no face qualifies, the path slides along the edge at the vertex whose
-  sliding velocity leaves it fastest (faces first: a face that takes the path is a classical
-  solution, sliding only the Filippov one). If neither exists no direction leaves the vertex and
-  the path stops: reason ``"boundary"`` on a boundary vertex (unless the field is zero on every
-  face around it), ``"sink"`` elsewhere. Coordinates below ``128·eps`` after a step are snapped
-  to 0, so a path that passes through a vertex up to rounding is treated as passing through it.
-* **Boundary edge** (or a non-manifold edge, which has no single neighbour): stop, reason
-  ``"boundary"``, at the point where the path reached it; paths never slide along such edges.
-* **Zero field** on the current face: stop, reason ``"sink"`` (there is no separate reason).
-* **Cycles** and very long paths: stop after ``max_steps`` segments, reason ``"step limit"``.
-* **Non-tangent fields**: the normal component is dropped (it has no rate), with the same
-  :class:`~torchflow.operators.NonTangentFieldWarning` as :func:`torchflow.covariant_derivative`;
-  speed and length use the tangential part.
-* **Limits are exact**: a path stopped by ``max_length``/``max_time`` ends exactly at that
-  length/time; when a limit and an edge are reached at the same instant, the limit is the reason.
-
-The tracer is not differentiable (which face a path visits is combinatorial): it runs under
-``torch.no_grad()`` on detached positions and field.
+Motion is in barycentric coordinates: with velocity w corner a's coordinate changes at
+r_a = ⟨∇φ_a, w⟩, and the path leaves through the edge opposite argmin over r_a < 0 of
+b_a / (−r_a). Seeds advance together on the device, one host sync per step. A trace
+returns a :class:`TraceResult` (points, faces, barycentric coordinates, why each path
+stopped: :class:`StopReason`). It is not differentiable (runs under ``torch.no_grad()``).
+The rules on edges and vertices and every degenerate case: docs/TRACER.md.
 """
 from __future__ import annotations
 

@@ -1,46 +1,19 @@
 r"""The Chebyshev adjoint: gradients of exp(t_i A) B by a transposed three-term recurrence.
 
-The Krylov and quadrature adjoints (:mod:`.adjoint`) solve on Aᵀ from every output time
-with a nonzero gradient down to the previous one: a loss on all of N outputs costs N
-short solves, each paying the start-up degree of a Krylov space again. This adjoint
-costs two passes of d products whatever N is.
+With the field of values of A in a box (:func:`field_of_values_box`), an ellipse around
+it with foci c ± γ (or c ± iγ) and M = (A − cI)/γ,
 
-Approximant. If the field of values W(A) lies in the rectangle R = [c − h, c + h] ×
-[−ω, ω] (:func:`field_of_values_box`), take the ellipse E_r with foci c ± iγ
-("imaginary" orientation, advection-like A: ω ≥ h) or c ± γ ("real", diffusion-like A)
-that contains R, and M = (A − cI)/γ. Then for every time t
+    exp(tA) ≈ p_t(A) = Σ_{j<d} a_j(t) Q_j(M),   Q_0 = I, Q_1 = M, Q_{j+1} = 2 M Q_j + σ Q_{j−1},
 
-    exp(tA) ≈ p_t(A) = Σ_{j<d} a_j(t) Q_j(M),
-    Q_0 = I,  Q_1 = M,  Q_{j+1} = 2 M Q_j + σ Q_{j−1},
+with ‖p_t(A) − exp(tA)‖₂ ≤ tol for every t_i (Crouzeix–Palencia; degree d from
+:func:`plan`). The loss Σ_i ⟨G_i, p_{t_i}(A) B⟩ is differentiated exactly by running the
+recurrence backwards (R_j = Σ_i a_j(t_i) G_i):
 
-with σ = +1, a_j(t) = ε_j e^{tc} J_j(tγ) (imaginary) or σ = −1, a_j(t) = ε_j e^{tc}
-I_j(tγ) (real), ε_0 = 1, ε_j = 2: the Chebyshev series of exp(tz) on the focal segment,
-written in real arithmetic (Q_j(M) = (−i)^{−j} T_j(−iM) in the imaginary case).
-|T_j| ≤ r^j on E_r bounds the truncation error on R by τ(t) = Σ_{j≥d} |a_j(t)| r^j, and
-Crouzeix–Palencia (‖f(A)‖ ≤ (1 + √2) sup_{W(A)} |f|) turns it into
+    Q̄_j = R_j + 2 Mᵀ Q̄_{j+1} + σ Q̄_{j+2},   ∂B = Q̄_0,
+    ∂A = (1/γ) [2 Σ_{j≥2} Q̄_j Q_{j−1}ᵀ + Q̄_1 Q_0ᵀ]   (on A's pattern for a CSR A):
 
-    ‖p_t(A) − exp(tA)‖₂ ≤ (1 + √2) τ(t),  and the same for Aᵀ (W(Aᵀ) = W(A)).
-
-For the derivative in A, a rectangle widened by η on every side bounds the Fréchet
-derivative of p_t − exp: ‖L(A, E)‖ ≤ (1 + √2) τ_η(t) / (2η) ‖E‖ (W of the block matrix
-[[A, 2ηE], [0, A]] lies within η of W(A)). The degree d is the smallest with
-(1 + √2) τ(t_i) ≤ tol (for B) and, when ∂A is wanted, ‖L(A, E)‖ ≤ tol·max|t_i|·‖E‖,
-minimised over γ and η.
-
-Gradient. The loss ⟨G_i, p_{t_i}(A) B⟩ is differentiated exactly, by running its
-evaluation backwards (the transposition principle). With R_j = Σ_i a_j(t_i) G_i:
-
-    Q̄_j = R_j + 2 Mᵀ Q̄_{j+1} + σ Q̄_{j+2}   (j ≥ 1),   ∂B = Q̄_0 = R_0 + Mᵀ Q̄_1 + σ Q̄_2,
-    ∂A = (1/γ) [2 Σ_{j≥2} Q̄_j Q_{j−1}ᵀ + Q̄_1 Q_0ᵀ]   (on A's pattern for a CSR A),
-
-so the backward takes d − 2 products with A (the blocks Q_j B, j ≤ d − 2, kept), d − 1
-with Aᵀ, GEMMs for R_j and the sampled products, in chunks of ``CHUNK`` blocks. Memory:
-d + 3·CHUNK blocks of n × k. The error is that of p_t: at most tol·Σ_i‖G_i‖ in ∂B and
-tol·max|t_i|·Σ_i‖G_i‖‖B‖ in ⟨∂A, E⟩ for ‖E‖₂ = 1, plus rounding relative to ‖exp(tA)‖.
-The rectangle is a bound (Gershgorin), so d over-resolves rather than under-resolves:
-at |V| = 163842 (D_v, 30 outputs, tol 1e-8) d = 136 against the forward's 77 Krylov
-blocks, the gradient error is 1.6e-11, and the backward takes 2.4× the forward
-(benchmarks/RESULTS.md).
+2d products whatever the number of outputs with a gradient; memory d + 3·``CHUNK``
+blocks of n × k. Derivation and bounds: docs/EXPM.md.
 """
 import math
 from dataclasses import dataclass

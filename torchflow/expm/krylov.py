@@ -1,57 +1,17 @@
 r"""Krylov (global Arnoldi) time stepping for X(t) = exp(tA) B with dense output.
 
-The k columns of B share one basis of n × k blocks (global Arnoldi, Jbilou et al.):
-with the inner product ⟨X, Y⟩_w = Σ_c w_c ⟨X_c, Y_c⟩ and β = ‖B‖_w, the recurrence
-builds blocks V_1 = B / β, V_2, … and a scalar Hessenberg matrix H_m with
+The k columns of B (n × k) share one basis of n × k blocks V_1 = B / β, V_2, …
+(global Arnoldi, weighted inner product ⟨X, Y⟩_w = Σ_c w_c ⟨X_c, Y_c⟩, β = ‖B‖_w):
 
     A [V_1 … V_m] = [V_1 … V_m] (H_m ⊗ I_k) + h_{m+1,m} V_{m+1} (e_mᵀ ⊗ I_k),
+    exp(sA) B ≈ β Σ_i [exp(s H_m) e_1]_i V_i   for every s of a step [0, h],
 
-and every time s of a step [0, h] is read off the same basis:
-
-    exp(sA) B ≈ β Σ_i [exp(s H_m) e_1]_i V_i,
-
-one scalar polynomial in A for all columns, as the Taylor series of exp(sA)B is. Its
-residual is β h_{m+1,m} (e_mᵀ exp(s H_m) e_1) V_{m+1} and the error obeys
-e(h) = ∫_0^h exp((h − s)A) r(s) ds, so with ‖exp(sA)‖ ≤ 1
-
-    ‖e(h)‖_w ≲ err(h) = β |h_{m+1,m} e_mᵀ ∫_0^h exp(s H_m) e_1 ds| = β |[exp(h Ĥ)]_{m+1,1}|,
-    Ĥ = [[H_m, 0], [h_{m+1,m} e_mᵀ, 0]]   ((m+1) × (m+1)),
-
-one small exponential that yields the coefficients exp(h H_m) e_1 and the estimate
-together, and column c errs by at most err(h) / √w_c. The relation above holds for
-whatever basis the recurrence produced, orthogonal or not, so the estimate stays valid
-under incomplete orthogonalisation; what non-orthogonality can spoil is rounding in the
-sum Σ y_i V_i (cancellation when Σ|y_i| ≫ ‖Σ y_i V_i‖), which is estimated and added,
-and which makes ``orth="auto"`` fall back to full Gram–Schmidt.
-
-Why a shared basis: per-column bases (the first design, (k, m+1, n)) need k sparse
-matrix–vector products per step and batched small exponentials; the shared basis needs
-one sparse × (n, k) product, one exponential, contiguous dot products, and its dense
-output is a single GEMM written straight into the (len(t), n, k) result. At |V| = 163842
-(k = 3, tol 1e-8) it takes the same 44 products and runs in 0.20 s instead of 0.34 s
-(benchmarks/RESULTS.md).
-
-Design (after Expokit's ``expv``, Niesen & Wright's ``phipm`` and KIOPS):
-
-* the weights w_c put every column on the scale of the largest (see
-  ``_Stepper._spread``), so the one weighted tolerance meets the per-column one;
-* the Krylov size adapts: the basis grows until the step to the end of the sweep meets
-  the tolerance, checked every ``check_every`` blocks (a host sync there only), and
-  after every block once the estimate is within a factor 1000 of the target, up to
-  ``m_max``; then the step size adapts on that same basis — a rejected step size costs
-  one small exponential, never a product;
-* all requested times inside an accepted step come from one small exponential and one
-  product of the coefficients with the basis;
-* complex A or B: ⟨X, Y⟩_w = Σ_c w_c X_cᴴ Y_c (Hermitian), a complex H; for
-  skew-Hermitian A, exp(sA) is unitary and the error is bounded with growth factor 1;
-* the Hessenberg matrix and its exponentials are float64 (complex128 for complex A or
-  B) even for float32 (complex64) A and B;
-* happy breakdown (h_{j+1,j} ≤ 100 ε times the largest Hessenberg entry so far) zeroes
-  the next block, which leaves an exactly invariant leading block in H; so does an
-  exhausted space (m = n blocks, orthogonalised in full): then one step is exact for
-  any length. ``orth="auto"`` orthogonalises in full from the start when n ≤
-  ``FULL_BELOW`` (the whole space fits in a basis of that size);
-* the basis lives in a pooled buffer (:mod:`.workspace`) reused by the next call.
+with the error estimate err(h) = β |[exp(h Ĥ)]_{m+1,1}|, Ĥ = [[H_m, 0], [h_{m+1,m} e_mᵀ, 0]]
+((m+1) × (m+1)): one small exponential gives the coefficients and the estimate. The
+basis grows until a step to the end of the sweep meets tol (up to ``m_max``, or what
+``max_memory`` allows), then the step size adapts on that basis. Orthogonalisation is
+incomplete (a short recurrence) or full (CGS2), ``orth="auto"`` choosing; the basis
+lives in the pooled buffer of :mod:`.workspace`. Design notes: docs/EXPM.md.
 """
 import functools
 

@@ -18,21 +18,13 @@ FLUSH_BLOCKS = 24
 
 
 class KrylovIntegral:
-    """s ∫ λ(σ) y(σ)ᵀ dσ of one sweep, exactly on the Krylov steps of y and λ.
+    """s ∫ λ(σ) y(σ)ᵀ dσ of one sweep, exactly on the Krylov steps of y and λ (module docstring).
 
-    On a piece [a, b] inside one forward step (basis V, y(σ) = Σ_i c_i(σ) V_i) and one
-    λ step (basis W, λ(σ) = Σ_l d_l(σ) W_l) both coefficient vectors follow linear
-    recurrences, c(σ) = exp(s(σ − a)H) c(a) and d(σ) = exp(s(b − σ)H_λ) d(b), so
-
-        M = ∫_a^b d(σ) c(σ)ᵀ dσ = top-right block of exp((b − a) [[s H_λ, d(b) c(a)ᵀ], [0, s Hᵀ]])
-
-    (Van Loan), one small exponential and no quadrature. Λ_i += Σ_l M_li W_l is added
-    while W is in place (see :class:`LambdaSteps` and :class:`StepAccumulator`); when
-    the walk has passed below a forward step, ∂A += s Σ_i Λ_i V_iᵀ on the pattern in one
-    sampled product per ``FLUSH_BLOCKS`` blocks, after transposing those blocks of V and
-    Λ into the operand layout. Memory: one Λ (the size of a forward basis) and
-    ``StepAccumulator.ROWS`` waiting blocks per forward step that the current λ step
-    overlaps, and the transposed blocks.
+    Λ_i += Σ_l M_li W_l is added while the λ basis W is in place (:class:`LambdaSteps`,
+    :class:`StepAccumulator`); once the walk is below a forward step, ∂A += s Σ_i Λ_i V_iᵀ
+    on the pattern, one sampled product per ``FLUSH_BLOCKS`` blocks. Memory: one Λ (the
+    size of a forward basis), ``StepAccumulator.ROWS`` waiting blocks per overlapped
+    forward step, and the transposed blocks.
     """
 
     def __init__(self, adjoint, trajectory, sign, tol):

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .render import NAN_COLOR
+from .colors import NAN_COLOR
 
 
 def _surface(pv, scene):

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from .._files import atomic_open
-from .render import _colormap, _face_colors, _to_numpy, as_points, color_limits, to_index_array
+from .arrays import as_points, to_index_array, to_numpy
+from .colors import color_limits, colormap, face_colors
 
 
 def _line_major(points):
@@ -113,7 +114,7 @@ def save_vtk_polydata(path, points, *, times=None):
     path = Path(path)
     samples, own_times = as_points(points)
     if times is not None:
-        times = _to_numpy(times, "times").reshape(-1)
+        times = to_numpy(times, "times").reshape(-1)
         if times.shape != (samples.shape[0],):
             raise ValueError(f"times must have shape ({samples.shape[0]},), got {times.shape}")
     else:
@@ -155,12 +156,12 @@ def save_mesh_with_face_colors(path, mesh, face_values, cmap="viridis", *, clim=
     path = Path(path)
     if path.suffix.lower() != ".ply":
         raise ValueError(f"save_mesh_with_face_colors writes PLY; got {path.suffix!r}: {path}")
-    vertices = _to_numpy(mesh.vertices, "mesh.vertices")
+    vertices = to_numpy(mesh.vertices, "mesh.vertices")
     faces = to_index_array(mesh.faces)
-    values = _to_numpy(face_values, "face_values")
+    values = to_numpy(face_values, "face_values")
     if values.shape != (len(faces),):
         raise ValueError(f"face_values must have shape ({len(faces)},), one value per face, got {values.shape}")
-    rgb = np.round(255 * _face_colors(values, _colormap(cmap), color_limits(values, clim)))
+    rgb = np.round(255 * face_colors(values, colormap(cmap), color_limits(values, clim)))
     data = np.empty(len(faces), dtype=[("n", "u1"), ("v", "<i4", 3), ("rgb", "u1", 3)])
     data["n"], data["v"], data["rgb"] = 3, faces, rgb
     _write_ply(path, [

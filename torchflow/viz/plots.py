@@ -12,7 +12,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import PercentFormatter
 
-from .render import _to_numpy
+from .arrays import to_numpy
 
 _MARKERS = "os^Dv<>pXh*"
 
@@ -36,7 +36,7 @@ def _save(figure, ax, path, title, legend):
 
 
 def _pair(x, y, label):
-    x, y = _to_numpy(x, f"{label!r} x").reshape(-1), _to_numpy(y, f"{label!r} y").reshape(-1)
+    x, y = to_numpy(x, f"{label!r} x").reshape(-1), to_numpy(y, f"{label!r} y").reshape(-1)
     if x.shape != y.shape or len(x) == 0:
         raise ValueError(f"series {label!r}: x and y must be non-empty and of equal length, got {len(x)} and {len(y)}")
     return x, y

@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from .._files import atomic_path
+from .arrays import as_points, to_index_array, to_numpy
 from .cameras import Camera, default_views, fit_camera
+from .colors import color_limits, colormap, face_colors, lightened, line_colors
 
 logger = logging.getLogger("torchflow.viz")
 
@@ -31,7 +33,6 @@ logger = logging.getLogger("torchflow.viz")
 DEFAULT_MAX_LINES = 4000
 
 MESH_COLOR = (0.78, 0.78, 0.80)
-NAN_COLOR = (0.55, 0.55, 0.55)
 BACKEND_NAMES = ("auto", "pyvista", "matplotlib")
 
 # Lines lie on the faces they cross; without a lift they z-fight with the surface
@@ -84,55 +85,6 @@ class Scene:
     title: str | None
 
 
-def _to_numpy(array, name):
-    if hasattr(array, "detach"):
-        array = array.detach().cpu().numpy()
-    try:
-        return np.asarray(array, dtype=np.float64)
-    except (TypeError, ValueError) as error:
-        raise TypeError(f"{name} must be a numeric tensor or array, got {type(array).__name__}") from error
-
-
-def to_index_array(faces):
-    """(|F|, 3) int64 numpy array from a tensor or array of face indices."""
-    if hasattr(faces, "detach"):
-        faces = faces.detach().cpu().numpy()
-    faces = np.asarray(faces)
-    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
-        raise ValueError(f"faces must be an integer (|F|, 3) array, got {faces.dtype} {faces.shape}")
-    return faces.astype(np.int64, copy=False)
-
-
-def as_points(flowlines):
-    """Flowline samples and times as numpy arrays.
-
-    Parameters
-    ----------
-    flowlines : Flowlines-like or (n, S, 3) tensor or array
-        Anything with a ``.points`` attribute (and optionally ``.times``), or the
-        samples themselves: ``points[i, s]`` is sample i of line s.
-
-    Returns
-    -------
-    points : (n, S, 3) float64 ndarray
-    times : (n,) float64 ndarray or None
-    """
-    times = None
-    if hasattr(flowlines, "points"):
-        times = getattr(flowlines, "times", None)
-        flowlines = flowlines.points
-    points = _to_numpy(flowlines, "flowline points")
-    if points.ndim != 3 or points.shape[2] != 3:
-        raise ValueError(f"flowline points must have shape (n, S, 3) (n samples of S lines), got {points.shape}")
-    if points.shape[0] < 2:
-        raise ValueError(f"flowlines need at least 2 samples per line to draw, got n={points.shape[0]}")
-    if times is not None:
-        times = _to_numpy(times, "flowline times").reshape(-1)
-        if times.shape != (points.shape[0],):
-            raise ValueError(f"flowline times must have shape ({points.shape[0]},), got {times.shape}")
-    return points, times
-
-
 def vertex_normals(vertices, faces):
     """Area-weighted unit vertex normals.
 
@@ -153,52 +105,6 @@ def vertex_normals(vertices, faces):
         np.add.at(normals, faces[:, k], weighted)
     norms = np.linalg.norm(normals, axis=1, keepdims=True)
     return np.divide(normals, norms, out=np.zeros_like(normals), where=norms > 0)
-
-
-def _colormap(cmap):
-    import matplotlib
-
-    return matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap
-
-
-def _lightened(cmap, amount):
-    from matplotlib.colors import ListedColormap
-
-    colors = cmap(np.linspace(0, 1, 256))[:, :3]
-    return ListedColormap(amount + (1 - amount) * colors, name=f"{cmap.name}_light")
-
-
-def _face_colors(face_values, cmap, clim):
-    from matplotlib.colors import Normalize
-
-    colors = np.empty((len(face_values), 3))
-    finite = np.isfinite(face_values)
-    colors[~finite] = NAN_COLOR
-    colors[finite] = _colormap(cmap)(Normalize(*clim)(face_values[finite]))[:, :3]
-    return colors
-
-
-def color_limits(face_values, clim=None):
-    """The colour range used for ``face_values``: ``clim`` or the finite min and max.
-
-    Returns
-    -------
-    (float, float)
-        Widened around a constant function so the colour map stays defined.
-    """
-    if clim is not None:
-        low, high = (float(c) for c in clim)
-        if not low < high:
-            raise ValueError(f"clim must be (low, high) with low < high, got {clim}")
-        return low, high
-    finite = face_values[np.isfinite(face_values)]
-    if len(finite) == 0:
-        return 0.0, 1.0
-    low, high = float(finite.min()), float(finite.max())
-    if high - low <= 1e-12 * max(1.0, abs(high)):
-        pad = 0.5 * max(1.0, abs(high))
-        low, high = low - pad, high + pad
-    return low, high
 
 
 def _subsample_lines(points, max_lines):
@@ -225,38 +131,9 @@ def _prepare_lines(points, vertices, normals, lift):
     return points + lift * line_normals, line_normals
 
 
-def line_colors(times, line_cmap, over_face_colors):
-    """RGBA colour of each sample index along the lines.
-
-    Parameters
-    ----------
-    times : (n,) ndarray
-        Sample times scaled to [0, 1].
-    line_cmap : str or matplotlib Colormap or None
-        Ramp from start to end; None picks one that reads on the surface.
-    over_face_colors : bool
-        Whether the surface carries a colour map.
-
-    Returns
-    -------
-    (n, 4) float ndarray
-        With ``line_cmap=None``: over face colours, black fading in from nearly
-        transparent at the seed (any hue would compete with the colour map);
-        over the plain grey mesh, "magma" from black to orange, stopping short of
-        its near-white end, which vanishes on grey.
-    """
-    if line_cmap is not None:
-        return _colormap(line_cmap)(times)
-    if over_face_colors:
-        rgba = np.zeros((len(times), 4))
-        rgba[:, 3] = 0.12 + 0.88 * times
-        return rgba
-    return _colormap("magma")(0.85 * times)
-
-
 def _build_scene(mesh, flowlines, face_values, *, max_lines, cmap, clim, line_cmap, line_width,
                  colorbar_title, title):
-    vertices = _to_numpy(mesh.vertices, "mesh.vertices")
+    vertices = to_numpy(mesh.vertices, "mesh.vertices")
     faces = to_index_array(mesh.faces)
     corners = vertices[faces]
     cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
@@ -266,14 +143,14 @@ def _build_scene(mesh, flowlines, face_values, *, max_lines, cmap, clim, line_cm
         vertices=vertices, faces=faces, face_normals=face_normals, face_centroids=corners.mean(axis=1),
         face_rgb=np.tile(MESH_COLOR, (len(faces), 1)), closed=bool(getattr(mesh, "is_closed", False)),
         lines=None, line_normals=None, line_rgba=None,
-        line_width=float(line_width), face_values=face_values, cmap=_colormap(cmap), clim=None,
+        line_width=float(line_width), face_values=face_values, cmap=colormap(cmap), clim=None,
         colorbar_title=colorbar_title, title=title,
     )
     if face_values is not None:
         scene.clim = color_limits(face_values, clim)
         if flowlines is not None and line_cmap is None:
-            scene.cmap = _lightened(scene.cmap, _LIGHTEN)
-        scene.face_rgb = _face_colors(face_values, scene.cmap, scene.clim)
+            scene.cmap = lightened(scene.cmap, _LIGHTEN)
+        scene.face_rgb = face_colors(face_values, scene.cmap, scene.clim)
     if flowlines is not None:
         points, times = flowlines
         diagonal = float(np.linalg.norm(np.ptp(vertices, axis=0)))
@@ -432,7 +309,7 @@ def render(mesh, flowlines=None, face_values=None, *, path=None, camera=None, si
     if width < 16 or height < 16:
         raise ValueError(f"size must be at least (16, 16) pixels, got {size}")
     if face_values is not None:
-        face_values = _to_numpy(face_values, "face_values")
+        face_values = to_numpy(face_values, "face_values")
         if face_values.shape != (mesh.n_faces,):
             raise ValueError(
                 f"face_values must have shape ({mesh.n_faces},), one value per face, got {face_values.shape}"
