@@ -47,7 +47,7 @@ def run_child(n_vertices, scipy_max, render, save):
 
     from torchflow import CovariantDerivative, TriMesh, fields, flowlines, meshes
     from torchflow.expm import expm_multiply
-    from torchflow.flowlines import escaped_flowlines
+    from torchflow.flow import escaped_flowlines
 
     generated = meshes.icosphere(LEVELS[n_vertices])
     V, F = generated.vertices.clone(), generated.faces.clone()

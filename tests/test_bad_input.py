@@ -242,7 +242,7 @@ def test_a_failed_write_leaves_no_file_and_keeps_the_old_one(tmp_path, monkeypat
     monkeypatch.setattr(matplotlib.image, "imsave", _disk_full)
     with pytest.raises(OSError, match="No space left"):
         if name.endswith(".png"):
-            from torchflow.viz.render import _write_png
+            from torchflow.viz.rendering import _write_png
 
             _write_png(path, np.zeros((4, 4, 3), dtype=np.uint8))
         else:
@@ -341,7 +341,7 @@ def test_commands_refuse_bad_meshes_and_sizes_in_one_line(workspace, capsys, mon
 
 
 def test_no_finite_flowline_writes_nothing_and_exits_1(workspace, capsys, monkeypatch):
-    module = importlib.import_module("torchflow.flowlines")  # the package's name is the function
+    module = importlib.import_module("torchflow.flow")  # the package's name is the function
 
     def all_escaped(mesh, v, points, times, factor=1.0):
         points.fill_(math.nan)  # what a blown-up flow returns

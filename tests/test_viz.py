@@ -298,7 +298,7 @@ def test_auto_falls_back_to_matplotlib_when_vtk_fails(sphere, monkeypatch):
     import torchflow.viz._vtk as vtk_backend
 
     # The package exports the function render, which shadows the module's name.
-    render_module = importlib.import_module("torchflow.viz.render")
+    render_module = importlib.import_module("torchflow.viz.rendering")
 
     def broken(*args):
         raise RuntimeError("no OpenGL context")

@@ -5,7 +5,7 @@ from every vertex are X(t) = exp(t D_v) X.
 """
 from . import fields, meshes, operators
 from .expm import expm_multiply
-from .flowlines import FlowlineEscapeWarning, Flowlines, flowlines
+from .flow import FlowlineEscapeWarning, Flowlines, flowlines
 from .mesh import TriMesh
 from .tracer import StopReason, Tracer, TraceResult, trace
 from .operators import CovariantDerivative, covariant_derivative

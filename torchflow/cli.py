@@ -192,7 +192,7 @@ def _solver_options(mesh, n, args):
 def _plain_words(caught):
     """The warnings of a run as summary lines; torch's own notices are dropped."""
     from .expm import ExpmOverflowWarning
-    from .flowlines import FlowlineEscapeWarning
+    from .flow import FlowlineEscapeWarning
     from .operators import NonTangentFieldWarning
     from .validation import MeshWarning
 
@@ -228,7 +228,7 @@ def _writing(option, path):
 
 def _flow_and_render(mesh, args, mesh_label):
     from . import fields
-    from .flowlines import default_sample_count, flowlines
+    from .flow import default_sample_count, flowlines
 
     if args.out:
         try:
@@ -256,7 +256,7 @@ def _flow_and_render(mesh, args, mesh_label):
     _advance(bar, "rendering")
     picture = None
     if args.out and usable:
-        from .viz.render import DEFAULT_MAX_LINES
+        from .viz.rendering import DEFAULT_MAX_LINES
 
         start = time.perf_counter()
         with _writing("--out", args.out):

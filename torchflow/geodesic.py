@@ -24,7 +24,7 @@ import scipy.sparse.linalg
 import torch
 
 from .operators import cotan_laplacian, div, grad
-from .operators._sparse import to_scipy
+from .sparse import to_scipy
 
 __all__ = ["heat_geodesic"]
 

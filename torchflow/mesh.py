@@ -252,7 +252,7 @@ class TriMesh:
     @derived
     def hat_gradients(self):
         """(|F|, 3, 3): gradient ∇φ_a of each corner's hat function on each face, [f, a, coordinate]."""
-        from .operators.grad import hat_gradients
+        from .operators.gradient import hat_gradients
 
         return hat_gradients(self.vertices, self.faces)
 

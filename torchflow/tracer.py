@@ -19,14 +19,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import List, Optional, Sequence, Union
+from typing import List, Optional, Union
 
 import torch
 
 from ._gather import gather_rows
 from .mesh import TriMesh
-from .operators.covariant_derivative import check_face_field, check_tangent
-from .operators.grad import hat_gradients
+from .operators.derivation import check_face_field, check_tangent
+from .operators.gradient import hat_gradients
 
 __all__ = ["StopReason", "TraceResult", "Tracer", "trace"]
 

@@ -25,7 +25,7 @@ import trimesh.remesh
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
 from common import command_line, curve, load_shared, markdown_table, parser, write_report  # noqa: E402
 from torchflow import FlowlineEscapeWarning, TriMesh, fields, flowlines, meshes  # noqa: E402
-from torchflow.flowlines import closest_points  # noqa: E402
+from torchflow.flow import closest_points  # noqa: E402
 from torchflow.viz.plots import plot_error_curves  # noqa: E402
 
 #: Samples per teddy flowline; fewer than the default 150 keeps the finest level's (n, |V|, 3)

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.special
 import torch
 
-from ..operators._sparse import csr_rows
+from ..sparse import csr_rows
 from . import workspace
 
 CROUZEIX = 1 + math.sqrt(2)

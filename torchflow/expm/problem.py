@@ -17,7 +17,7 @@ from typing import List, Optional
 
 import torch
 
-from ..operators._sparse import coo_to_csr, csr_rows, unchecked_csr
+from ..sparse import coo_to_csr, csr_rows, unchecked_csr
 
 SUPPORTED_DTYPES = (torch.float32, torch.float64, torch.complex64, torch.complex128)
 
@@ -102,7 +102,7 @@ class Operator:
             self.A = self.product_matrix = self.A.to(dtype)
         elif self.kind == "sparse":
             # torch's CSR .to() has no backward; rebuilding from the values keeps the pattern's gradient.
-            from ..operators._sparse import csr_tensor
+            from ..sparse import csr_tensor
 
             # The promoted values, not A.values(), carry the gradient: a complex CSR's values
             # view has no real part for the backward of .to() to take.

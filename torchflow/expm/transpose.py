@@ -6,7 +6,7 @@ pattern is one gather. For complex A the adjoint needs Aᴴ: the values are conj
 """
 import torch
 
-from ..operators._sparse import csr_rows, unchecked_csr
+from ..sparse import csr_rows, unchecked_csr
 from . import workspace
 
 

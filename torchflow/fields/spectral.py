@@ -21,7 +21,7 @@ import torch
 
 from .._files import atomic_open
 from ..operators import cotan_laplacian
-from ..operators._sparse import to_scipy
+from ..sparse import to_scipy
 from .basic import gradient, normalize
 
 

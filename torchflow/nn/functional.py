@@ -20,7 +20,7 @@ import torch
 
 from ..expm import expm_multiply
 from ..expm import default_tol
-from ..flowlines import default_sample_count
+from ..flow import default_sample_count
 from ..mesh import TriMesh
 from ..operators import CovariantDerivative, csr_tensor
 

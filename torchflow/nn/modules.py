@@ -18,6 +18,7 @@ and ``.double()`` move them.
 import torch
 from torch import nn
 
+from ..fields.ops import face_gradient, mean_norm, tangential
 from ..fields.spectral import combine_eigenfunction_gradients, eigenfunction_gradients
 from ..mesh import TriMesh
 from ..operators import hat_gradients
@@ -29,13 +30,27 @@ def _normalized(v, face_areas):
 
     A zero field has no direction to keep: raise rather than return 0/0 = NaN.
     """
-    beta = (torch.linalg.vector_norm(v, dim=-1) * face_areas).sum(-1) / face_areas.sum()
+    beta = mean_norm(v, face_areas)
     if bool((beta == 0).any()):
         raise ValueError(
             "the field is zero on every face, so normalized=True (v / mean|v|) is undefined; "
             "start from nonzero parameters or use normalized=False"
         )
     return v / beta.unsqueeze(-1).unsqueeze(-1)
+
+
+def _initial_parameter(name, value, shape, mesh):
+    """``value`` as a Parameter of the module, after checking it: refused, not cast, when it
+    has another dtype or device than the mesh (as every tensor input of torchflow)."""
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape {shape}, got {type(value).__name__}")
+    if tuple(value.shape) != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(value.shape)}")
+    if value.dtype != mesh.dtype:
+        raise TypeError(f"{name} has dtype {value.dtype} but the mesh is {mesh.dtype}; convert one of them")
+    if value.device != mesh.device:
+        raise ValueError(f"{name} is on {value.device} but the mesh is on {mesh.device}")
+    return nn.Parameter(value.detach().clone())
 
 
 class _MeshModule(nn.Module):
@@ -132,7 +147,7 @@ class FaceField(_MeshModule):
     Parameters
     ----------
     mesh : TriMesh
-    init : (|F|, 3) tensor, optional (default small random vectors)
+    init : (|F|, 3) tensor of the mesh's dtype and device, optional (default small random vectors)
     normalized : bool, default False
         Divide by the area-weighted mean norm.
 
@@ -145,15 +160,13 @@ class FaceField(_MeshModule):
         super().__init__(mesh)
         if init is None:
             init = 0.01 * torch.randn(mesh.n_faces, 3, dtype=mesh.dtype, device=mesh.device)
-        if init.shape != (mesh.n_faces, 3):
-            raise ValueError(f"init must have shape ({mesh.n_faces}, 3), got {tuple(init.shape)}")
-        self.vectors = nn.Parameter(init.detach().clone().to(mesh.dtype))
+        self.vectors = _initial_parameter("init", init, (mesh.n_faces, 3), mesh)
         self.register_buffer("normals", mesh.face_normals.detach().clone())
         self.register_buffer("face_areas", mesh.face_areas.detach().clone())
         self.normalized = normalized
 
     def forward(self):
-        v = self.vectors - (self.vectors * self.normals).sum(-1, keepdim=True) * self.normals
+        v = tangential(self.vectors, self.normals)
         return _normalized(v, self.face_areas) if self.normalized else v
 
 
@@ -165,7 +178,7 @@ class PotentialField(_MeshModule):
     mesh : TriMesh
     normalized : bool, default False
         Divide by the area-weighted mean norm (a zero field then raises a ValueError).
-    f, g : (|V|,) tensors, optional
+    f, g : (|V|,) tensors of the mesh's dtype and device, optional
         Initial potentials. Default zeros (the identity flow) when not normalized; when
         normalized, a zero field has no direction, so the default is the linear functions
         f = a·x, g = b·x with a, b drawn from ``torch``'s generator (a smooth nonzero
@@ -184,19 +197,16 @@ class PotentialField(_MeshModule):
                     value = mesh.vertices.detach() @ torch.randn(3, dtype=mesh.dtype).to(mesh.device)
                 else:
                     value = torch.zeros(mesh.n_vertices, dtype=mesh.dtype, device=mesh.device)
-            if not isinstance(value, torch.Tensor) or value.shape != (mesh.n_vertices,):
-                raise ValueError(f"{name} must be a tensor of shape ({mesh.n_vertices},), got {getattr(value, 'shape', value)}")
-            setattr(self, name, nn.Parameter(value.detach().clone().to(device=mesh.device, dtype=mesh.dtype)))
+            setattr(self, name, _initial_parameter(name, value, (mesh.n_vertices,), mesh))
         self.register_buffer("hat_gradients", hat_gradients(mesh.vertices, mesh.faces).detach())
         self.register_buffer("normals", mesh.face_normals.detach().clone())
         self.register_buffer("face_areas", mesh.face_areas.detach().clone())
         self.normalized = normalized
 
-    def _gradient(self, potential):
-        return torch.einsum("fac,fa->fc", self.hat_gradients, potential[self.faces])
-
     def forward(self):
-        v = self._gradient(self.f) + torch.linalg.cross(self.normals, self._gradient(self.g), dim=-1)
+        gradient_f = face_gradient(self.hat_gradients, self.faces, self.f)
+        gradient_g = face_gradient(self.hat_gradients, self.faces, self.g)
+        v = gradient_f + torch.linalg.cross(self.normals, gradient_g, dim=-1)
         return _normalized(v, self.face_areas) if self.normalized else v
 
 
@@ -210,7 +220,7 @@ class SpectralField(_MeshModule):
         Number of non-constant eigenfunctions (computed once, cached per mesh).
     normalized : bool, default True
         Divide by the area-weighted mean norm, as the thesis's v_LB.
-    alpha, beta : (k,) tensors, optional initial coefficients (default uniform in
+    alpha, beta : (k,) tensors of the mesh's dtype and device, optional initial coefficients (default uniform in
         (−0.5, 0.5) from ``torch``'s generator).
 
     Shapes
@@ -225,10 +235,8 @@ class SpectralField(_MeshModule):
         self.register_buffer("face_areas", mesh.face_areas.detach().clone())
         for name, value in (("alpha", alpha), ("beta", beta)):
             if value is None:
-                value = torch.rand(k, dtype=mesh.dtype) - 0.5
-            if value.shape != (k,):
-                raise ValueError(f"{name} must have shape ({k},), got {tuple(value.shape)}")
-            setattr(self, name, nn.Parameter(value.detach().clone().to(device=mesh.device, dtype=mesh.dtype)))
+                value = (torch.rand(k, dtype=mesh.dtype) - 0.5).to(mesh.device)
+            setattr(self, name, _initial_parameter(name, value, (k,), mesh))
         self.normalized = normalized
 
     def forward(self):
@@ -312,8 +320,7 @@ class MLPField(nn.Module):
                 raise ValueError(f"give one vertex_features tensor per mesh ({len(mesh)}), got {len(features)}")
             return [self(m, h) for m, h in zip(mesh, features)]
         raw = self.mlp(self.face_inputs(mesh, vertex_features))
-        normals = mesh.face_normals
-        v = mesh.characteristic_length * (raw - (raw * normals).sum(1, keepdim=True) * normals)
+        v = mesh.characteristic_length * tangential(raw, mesh.face_normals)
         return _normalized(v, mesh.face_areas) if self.normalized else v
 
     def extra_repr(self):

@@ -1,26 +1,26 @@
-"""Discrete operators on triangle meshes, as torch sparse CSR tensors.
+"""Discrete operators on triangle meshes, as torch sparse CSR tensors (one file per concept).
 
 Sizes: grad 3|F|×|V| (face-major rows 3f + c), div |V|×3|F|, cotan_laplacian |V|×|V|,
 mass_matrix |V|×|V|, face_mass_matrix (G_F) 3|F|×3|F|, face_to_vertex (I_FV) |V|×|F|,
 face_dot ([v]•ᵀ) |F|×3|F|, face_scale ([v]•) 3|F|×|F|, rotation (J) 3|F|×3|F|,
 edge_operator (E) 3|F|×|V|, covariant_derivative (D_v) |V|×|V|.
 """
-from ._sparse import csr_tensor
-from .covariant_derivative import (
+from ..sparse import csr_tensor
+from .derivation import (
     CovariantDerivative,
     NonTangentFieldWarning,
     check_tangent,
     covariant_derivative,
     tangent_defect,
 )
+from .averaging import face_to_vertex
+from .cross_products import cross_product_matrices, rotation
 from .divergence import div
-from .edge_operator import edge_operator
-from .face_dot import face_dot, face_scale
-from .face_to_vertex import face_to_vertex
-from .grad import grad, hat_gradients
+from .edges import edge_operator
+from .face_products import face_dot, face_scale
+from .gradient import grad, hat_gradients
 from .laplacian import corner_cotangents, cotan_laplacian
 from .mass import face_mass_matrix, mass_matrix
-from .rotation import cross_product_matrices, rotation
 
 __all__ = [
     "CovariantDerivative",

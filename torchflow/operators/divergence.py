@@ -4,8 +4,8 @@
 dual cell of vertex i; divide by A_V(i) for a pointwise value. With this sign
 div ∘ grad = −L, L the positive semi-definite cotangent Laplacian.
 """
-from ._sparse import face_corner_csr
-from .grad import hat_gradients
+from ..sparse import face_corner_csr
+from .gradient import hat_gradients
 
 
 def div(mesh):

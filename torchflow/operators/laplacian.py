@@ -6,7 +6,7 @@ L_ii = −Σ_{j≠i} L_ij. It equals gradᵀ G_F grad (the Dirichlet energy
 """
 import torch
 
-from ._sparse import csr_from_triplets
+from ..sparse import csr_from_triplets
 
 
 def corner_cotangents(vertices, faces):

@@ -3,7 +3,7 @@
 A_V = diag(A_V(i)), A_V(i) = (1/3) Σ_{f ∋ i} A_F(f) (barycentric lumping).
 G_F = diag(A_F repeated 3 times), face-major like :func:`torchflow.operators.grad`.
 """
-from ._sparse import diagonal_csr
+from ..sparse import diagonal_csr
 
 
 def mass_matrix(mesh):

@@ -7,7 +7,7 @@ off-screen) or a matplotlib fallback; ``plots`` draws the experiments' curves;
 from .cameras import DEFAULT_VIEW_ORDER, VIEWS, Camera, default_views, fit_camera
 from .export import save_mesh_with_face_colors, save_polylines, save_vtk_polydata
 from .plots import plot_error_curves, plot_series, plot_work_precision
-from .render import DEFAULT_MAX_LINES, RenderedImage, pyvista_available, render
+from .rendering import DEFAULT_MAX_LINES, RenderedImage, pyvista_available, render
 
 __all__ = [
     "DEFAULT_MAX_LINES",

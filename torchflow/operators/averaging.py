@@ -7,7 +7,7 @@ are empty).
 import torch
 
 from .._gather import gather_rows
-from ._sparse import csr_from_triplets
+from ..sparse import csr_from_triplets
 
 
 def face_to_vertex_weights(mesh):

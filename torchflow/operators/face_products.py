@@ -3,7 +3,7 @@
 [v]• ∈ R^{3|F|×|F|} multiplies a face function s by v (row 3f + c: v_fc s_f);
 [v]•ᵀ ∈ R^{|F|×3|F|} takes the face-wise dot product ⟨v_f, w_f⟩ with a face field w.
 """
-from ._sparse import block_diagonal_csr
+from ..sparse import block_diagonal_csr
 
 
 def face_dot(v):

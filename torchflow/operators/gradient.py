@@ -13,7 +13,7 @@ the per-face gradient and a face field v of shape (|F|, 3) matches ``v.reshape(-
 import torch
 
 from .._gather import gather_rows
-from ._sparse import face_corner_csr
+from ..sparse import face_corner_csr
 
 
 def _rotated_edges_and_double_areas(vertices, faces):

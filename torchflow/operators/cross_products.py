@@ -5,7 +5,7 @@ J² = −1, and J grad f is (discretely) divergence-free.
 """
 import torch
 
-from ._sparse import block_diagonal_csr
+from ..sparse import block_diagonal_csr
 
 
 def cross_product_matrices(normals):

@@ -5,8 +5,8 @@ by π/2 in the face plane. Since ∇φ_a = e_a^⊥ / (2 A_f), E = 2 diag(A_F) gr
 no division by the area and stays finite on degenerate faces.
 Row layout face-major (3f + c), as :func:`torchflow.operators.grad`.
 """
-from ._sparse import face_corner_csr
-from .grad import rotated_edges
+from ..sparse import face_corner_csr
+from .gradient import rotated_edges
 
 
 def edge_operator(mesh):

@@ -21,9 +21,9 @@ import warnings
 import torch
 
 from .._gather import gather_rows
-from ._sparse import csr_tensor
-from .face_to_vertex import face_to_vertex_weights
-from .grad import hat_gradients
+from ..sparse import csr_tensor
+from .averaging import face_to_vertex_weights
+from .gradient import hat_gradients
 
 # Relative size of a face's normal component |⟨v_f, N_f⟩| / |v_f| above which a field
 # counts as not tangent: far above rounding, far below any intended normal part.
