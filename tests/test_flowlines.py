@@ -8,7 +8,8 @@ import torch
 
 from helpers import random_tangent_field, shared_mesh_path
 from torchflow import FlowlineEscapeWarning, TriMesh, fields, flowlines, meshes
-from torchflow.flow import closest_points, default_sample_count, escaped_flowlines
+from torchflow.flow import closest_points, escaped_flowlines
+from torchflow.time_grid import default_sample_count
 
 # Max error over all vertices and samples (in units of r_M), v = β grad Z, t = 0.2 r_M,
 # 30 samples, measured with an independent implementation (issue 4 / METHOD.md).

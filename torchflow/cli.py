@@ -228,7 +228,8 @@ def _writing(option, path):
 
 def _flow_and_render(mesh, args, mesh_label):
     from . import fields
-    from .flow import default_sample_count, flowlines
+    from .flow import flowlines
+    from .time_grid import default_sample_count
 
     if args.out:
         try:

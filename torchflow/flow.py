@@ -30,19 +30,12 @@ import torch
 from ._files import atomic_path
 from .expm import expm_multiply
 from .expm.memory import check_solve_memory
+from . import time_grid
 from .operators import CovariantDerivative
-
-#: Samples per flowline per unit of t / r_M (thesis ch. 5: n r_M / t ≈ 300 is ample).
-SAMPLES_PER_CHARACTERISTIC_LENGTH = 300
 
 
 class FlowlineEscapeWarning(UserWarning):
     """Some flowlines moved further than the field's speed allows: the flow blew up."""
-
-
-def default_sample_count(mesh, t):
-    """n = round(300 · |t| / r_M), at least 2 (the thesis's rule)."""
-    return max(2, round(SAMPLES_PER_CHARACTERISTIC_LENGTH * abs(t) / mesh.characteristic_length))
 
 
 @dataclass
@@ -146,27 +139,6 @@ def closest_points(mesh, points, *, progress=False, chunk=20000):
     return closest, distances
 
 
-def _sample_times(mesh, t, n, times, check_memory):
-    if times is not None:
-        if t is not None or n is not None:
-            raise ValueError("give either t (and optionally n) or times, not both")
-        times = torch.as_tensor(times, dtype=mesh.dtype, device=mesh.device)
-        if times.ndim != 1 or times.numel() < 1:
-            raise ValueError(f"times must be a non-empty 1-D sequence, got shape {tuple(times.shape)}")
-        return times
-    if t is None:
-        raise ValueError("give the flow time t (e.g. t = 0.1 * mesh.characteristic_length) or times")
-    t = float(t)
-    if not math.isfinite(t):
-        raise ValueError(f"t must be finite, got {t}")
-    n = default_sample_count(mesh, t) if n is None else int(n)
-    if n < 2:
-        raise ValueError(f"n must be at least 2 (the start and the end), got {n}")
-    # Before the grid itself: n = 1e11 must be refused, not allocated.
-    check_memory(n)
-    return torch.linspace(0.0, t, n, dtype=mesh.dtype, device=mesh.device)
-
-
 def flowlines(
     mesh,
     v,
@@ -240,7 +212,7 @@ def flowlines(
         check_solve_memory(mesh.n_vertices, 3, 0 if out is not None else count, mesh.dtype, mesh.device,
                            method=method, options=options, output_dtype=sample_dtype)
 
-    sample_times = _sample_times(mesh, t, n, times, check_memory)
+    sample_times = time_grid.sample_times(mesh, t, n, times, check_memory=check_memory)
     if sample_dtype is not None and out is None:
         if sample_dtype not in (torch.float32, torch.float64):
             raise TypeError(f"sample_dtype must be torch.float32 or torch.float64, got {sample_dtype}")

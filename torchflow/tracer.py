@@ -25,7 +25,7 @@ import torch
 
 from ._gather import gather_rows
 from .mesh import TriMesh
-from .operators.derivation import check_face_field, check_tangent
+from .field_checks import check_face_field, check_tangent
 from .operators.gradient import hat_gradients
 
 __all__ = ["StopReason", "TraceResult", "Tracer", "trace"]
@@ -223,24 +223,17 @@ class Tracer:
     def _build_neighbours(self):
         """neighbour_face[f, a]: face across the edge opposite corner a (−1: boundary or
         non-manifold); neighbour_corner[f, a]: that face's corner opposite the same edge."""
-        topology = self.mesh.edge_topology
         n_halfedges = 3 * self.mesh.n_faces
-        halfedge = torch.arange(n_halfedges, device=self.mesh.device)
-        edge = topology.face_edges.reshape(-1)
-        start = topology.edge_start[edge]
-        first = topology.halfedges_by_edge[start]
-        second = topology.halfedges_by_edge[(start + 1).clamp_max(n_halfedges - 1)]
-        other = torch.where(first == halfedge, second, first)
-        manifold = topology.edge_face_count[edge] == 2
+        twin = self.mesh.edge_topology.halfedge_twin  # −1 on boundary and non-manifold edges
         # Half-edge 3f + k joins corners k and k+1, so it is the edge opposite corner (k + 2) % 3.
-        face_across = torch.where(manifold, other // 3, -1).view(-1, 3)
-        corner_across = ((other % 3 + 2) % 3).view(-1, 3)
+        face_across = torch.where(twin >= 0, twin // 3, -1)
+        corner_across = (twin % 3 + 2) % 3
         opposite_to_halfedge = torch.tensor([1, 2, 0], device=self.mesh.device)
         self.neighbour_face = face_across[:, opposite_to_halfedge]
         self.neighbour_corner = corner_across[:, opposite_to_halfedge]
-        # The walk addresses corners by flat id 3f + a (a gather from a flat table is far cheaper
-        # than 2-D advanced indexing, and ``take`` is slower still when the threads are contended): the neighbour's corner across the edge opposite 3f + a
-        # (−1: none), and the next and previous corner of the same face.
+        # The walk addresses corners by flat id 3f + a (a gather from a flat table is far
+        # cheaper than 2-D advanced indexing): the neighbour's corner across the edge
+        # opposite 3f + a (−1: none), and the next and previous corner of the same face.
         self.across_corner = torch.where(
             self.neighbour_face >= 0, 3 * self.neighbour_face + self.neighbour_corner, -1
         ).reshape(-1)

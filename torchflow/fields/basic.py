@@ -10,21 +10,9 @@ import math
 import torch
 
 from .._gather import gather_rows
+from ..field_checks import check_face_field, check_vertex_function
 from ..operators import hat_gradients
-
-
-def _check_vertex_function(mesh, f):
-    if not isinstance(f, torch.Tensor) or f.ndim not in (1, 2) or f.shape[0] != mesh.n_vertices:
-        shape = tuple(f.shape) if isinstance(f, torch.Tensor) else type(f).__name__
-        raise ValueError(
-            f"f must be a tensor of shape (|V|,) = ({mesh.n_vertices},) or (|V|, k), got {shape}"
-        )
-
-
-def _check_face_vectors(mesh, v, name="v"):
-    if not isinstance(v, torch.Tensor) or v.shape != (mesh.n_faces, 3):
-        shape = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
-        raise ValueError(f"{name} must be a tensor of shape (|F|, 3) = ({mesh.n_faces}, 3), got {shape}")
+from .ops import face_gradient, mean_norm, tangential
 
 
 def gradient(mesh, f):
@@ -33,32 +21,30 @@ def gradient(mesh, f):
     (grad f)_f = Σ_a f(f_a) ∇φ_a, the rows of :func:`torchflow.operators.grad` without
     assembling that 3|F| × |V| matrix. Several functions at once: (|V|, k) → (|F|, 3, k).
     """
-    _check_vertex_function(mesh, f)
+    check_vertex_function(mesh, f)
     # A mesh whose positions require grad gets fresh gradients, so each call has its own graph.
     gradients = hat_gradients(mesh.vertices, mesh.faces) if mesh.vertices.requires_grad else mesh.hat_gradients
-    values = gather_rows(f.to(mesh.dtype), mesh.faces)
-    return torch.einsum("fac,fa...->fc...", gradients, values)
+    return face_gradient(gradients, mesh.faces, f)
 
 
 def rotate(mesh, v):
     """J v = N × v per face: (|F|, 3) → (|F|, 3), a quarter turn in each tangent plane."""
-    _check_face_vectors(mesh, v)
+    check_face_field(mesh, v, finite=False)
     return torch.linalg.cross(mesh.face_normals, v, dim=1)
 
 
 def project(mesh, v):
     """Remove the normal component of each face vector: v − ⟨v, N⟩ N, (|F|, 3)."""
-    _check_face_vectors(mesh, v)
-    normals = mesh.face_normals
-    return v - (v * normals).sum(1, keepdim=True) * normals
+    check_face_field(mesh, v, finite=False)
+    return tangential(v, mesh.face_normals)
 
 
 def from_vertex_vectors(mesh, w):
     """(|V|, 3) vertex vectors → (|F|, 3): the mean of each face's corners, projected."""
-    if not isinstance(w, torch.Tensor) or w.shape != (mesh.n_vertices, 3):
-        shape = tuple(w.shape) if isinstance(w, torch.Tensor) else type(w).__name__
-        raise ValueError(f"w must be a tensor of shape (|V|, 3) = ({mesh.n_vertices}, 3), got {shape}")
-    return project(mesh, w.to(mesh.dtype)[mesh.faces].mean(1))
+    if isinstance(w, torch.Tensor) and w.shape != (mesh.n_vertices, 3):
+        raise ValueError(f"w must have shape (|V|, 3) = ({mesh.n_vertices}, 3), got {tuple(w.shape)}")
+    check_vertex_function(mesh, w, name="w")
+    return project(mesh, gather_rows(w, mesh.faces).mean(1))
 
 
 def from_function(mesh, function):
@@ -71,7 +57,7 @@ def from_function(mesh, function):
 
 def norm(mesh, v):
     """|v_f| per face, (|F|,)."""
-    _check_face_vectors(mesh, v)
+    check_face_field(mesh, v, finite=False)
     return torch.linalg.vector_norm(v, dim=1)
 
 
@@ -99,9 +85,9 @@ def normalize(mesh, v, *, faces=None, reference=None):
         norm ≤ 1000 ε · max(β, reference)): a field normal to the surface or a gradient
         of a constant would otherwise be blown up to unit size and flowed.
     """
-    _check_face_vectors(mesh, v)
+    check_face_field(mesh, v, finite=False)
     weights = mesh.face_areas if faces is None else mesh.face_areas * faces.to(mesh.dtype)
-    beta = (norm(mesh, v) * weights).sum() / weights.sum()
+    beta = mean_norm(v, weights)
     _refuse_rounding_noise(mesh, v, weights, float(beta), reference)
     return v / beta, beta
 

@@ -134,7 +134,7 @@ def lb_field(mesh, alpha, beta, *, normalized=True, cache_dir=None):
 
     Parameters
     ----------
-    alpha, beta : (K,) tensors (differentiable)
+    alpha, beta : (K,) tensors of the mesh's dtype and device (differentiable)
     normalized : bool
         Divide by the area-weighted mean norm.
     cache_dir : str or Path, optional
@@ -144,10 +144,15 @@ def lb_field(mesh, alpha, beta, *, normalized=True, cache_dir=None):
     -------
     (|F|, 3) tensor.
     """
+    for name, value in (("alpha", alpha), ("beta", beta)):
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"{name} must be a 1-D torch.Tensor, got {type(value).__name__}")
+        if value.dtype != mesh.dtype:
+            raise TypeError(f"{name} has dtype {value.dtype} but the mesh is {mesh.dtype}; convert one of them")
     if alpha.shape != beta.shape or alpha.ndim != 1:
         raise ValueError(f"alpha and beta must be 1-D of one length, got {tuple(alpha.shape)} and {tuple(beta.shape)}")
     gradients = eigenfunction_gradients(mesh, alpha.shape[0], cache_dir=cache_dir)
-    v = combine_eigenfunction_gradients(gradients, mesh.face_normals, alpha.to(mesh.dtype), beta.to(mesh.dtype))
+    v = combine_eigenfunction_gradients(gradients, mesh.face_normals, alpha, beta)
     return normalize(mesh, v)[0] if normalized else v
 
 
@@ -164,4 +169,4 @@ def random_lb_field(mesh, k=100, seed=0, *, cache_dir=None):
     generator = np.random.default_rng(seed)
     alpha = torch.from_numpy(generator.uniform(-0.5, 0.5, size=k))
     beta = torch.from_numpy(generator.uniform(-0.5, 0.5, size=k))
-    return lb_field(mesh, alpha.to(mesh.device), beta.to(mesh.device), cache_dir=cache_dir)
+    return lb_field(mesh, alpha.to(mesh.device, mesh.dtype), beta.to(mesh.device, mesh.dtype), cache_dir=cache_dir)

@@ -18,9 +18,8 @@ import math
 
 import torch
 
-from ..expm import expm_multiply
-from ..expm import default_tol
-from ..flow import default_sample_count
+from .. import time_grid
+from ..expm import default_tol, expm_multiply
 from ..mesh import TriMesh
 from ..operators import CovariantDerivative, csr_tensor
 
@@ -32,65 +31,6 @@ BATCH_MODES = ("auto", "block", "loop")
 # overheads dominate there), 0.84-1.43x on meshes of ~2600 and 1.05-2.37x on 10k-40k,
 # with up to 1.84x the memory.
 BLOCK_MAX_VERTICES = 5_000
-
-
-def check_grid(t=None, n=None, times=None):
-    """Validate a flow's time grid without a mesh: t finite, n an integer ≥ 2, or finite 1-D times.
-
-    Returns ``(t, n, times)`` with t a float (or None), n an int (or None) and times a
-    float64 tensor (or None).
-    """
-    if times is None:
-        if t is None:
-            raise ValueError("give the flow time t or explicit times")
-        if isinstance(t, torch.Tensor):
-            if t.numel() != 1:
-                raise ValueError(f"t must be a single number, got a tensor of shape {tuple(t.shape)}")
-            t = t.item()
-        if isinstance(t, bool) or not isinstance(t, (int, float)):
-            raise TypeError(f"t must be a real number, got {type(t).__name__}")
-        if not math.isfinite(t):
-            raise ValueError(f"t must be finite, got {t}")
-        if n is not None:
-            if isinstance(n, bool) or not isinstance(n, (int, float)) or int(n) != n:
-                raise TypeError(f"n must be an integer, got {n!r}")
-            if n < 2:
-                raise ValueError(f"n must be at least 2, got {n}")
-            n = int(n)
-        return float(t), n, None
-    if t is not None or n is not None:
-        raise ValueError("give either t (and optionally n) or times, not both")
-    times = torch.as_tensor(times).to(torch.float64) if not isinstance(times, torch.Tensor) else times
-    if times.ndim != 1 or times.numel() == 0:
-        raise ValueError(f"times must be a non-empty 1-D sequence, got shape {tuple(times.shape)}")
-    if not bool(torch.isfinite(times).all()):
-        raise ValueError("times must be finite")
-    return None, None, times
-
-
-def flow_times(mesh, t=None, n=None, times=None):
-    """The sample times of a flow on ``mesh``: ``linspace(0, t, n)`` or ``times``.
-
-    Parameters
-    ----------
-    mesh : TriMesh
-        Gives the dtype, the device and the default n = round(300 |t| / r_M) (at least 2).
-    t : float, optional
-        Final time, finite.
-    n : int, optional
-        Number of samples, at least 2.
-    times : 1-D sequence or tensor, optional
-        Explicit finite times instead of t and n.
-
-    Returns
-    -------
-    (n,) tensor of the mesh's dtype and device
-    """
-    t, n, times = check_grid(t, n, times)
-    if times is not None:
-        return times.to(dtype=mesh.dtype, device=mesh.device)
-    n = default_sample_count(mesh, t) if n is None else n
-    return torch.linspace(0.0, t, n, dtype=mesh.dtype, device=mesh.device)
 
 
 def _check_tensor(name, x, mesh, shape_text, shapes):
@@ -168,7 +108,7 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
     if isinstance(mesh, (list, tuple)):
         return _flow_list(mesh, v, features, t, n, times, method, tol, batch)
     fields, features, batched = _check_one_mesh(mesh, v, features)
-    sample_times = flow_times(mesh, t, n, times)
+    sample_times = time_grid.sample_times(mesh, t, n, times)
     builder = CovariantDerivative.of(mesh)
     operators = [builder(field, check=False) for field in fields]
     outputs = _solve([(D, X) for D, X in zip(operators, features)], sample_times, method, tol, batch)
@@ -187,7 +127,7 @@ def _flow_list(meshes, fields, features, t, n, times, method, tol, batch):
     problems, grids, batched = [], [], []
     for mesh, v, feature in zip(meshes, fields, features):
         stack, feature, was_batched = _check_one_mesh(mesh, v, feature)
-        grids.append(flow_times(mesh, t, n, times))
+        grids.append(time_grid.sample_times(mesh, t, n, times))
         builder = CovariantDerivative.of(mesh)
         problems.append([(builder(field, check=False), X) for field, X in zip(stack, feature)])
         batched.append(was_batched)

@@ -18,6 +18,7 @@ and ``.double()`` move them.
 import torch
 from torch import nn
 
+from .. import time_grid
 from ..fields.ops import face_gradient, mean_norm, tangential
 from ..fields.spectral import combine_eigenfunction_gradients, eigenfunction_gradients
 from ..mesh import TriMesh
@@ -110,10 +111,10 @@ class Flow(_MeshModule):
             )
         if batch not in functional.BATCH_MODES:
             raise ValueError(f"batch must be one of {functional.BATCH_MODES}, got {batch!r}")
-        t, n, times = functional.check_grid(t, n, times)
+        t, n, times = time_grid.check_grid(t, n, times)
         if mesh is not None:
             _MeshModule.__init__(self, mesh)
-            self.register_buffer("times", functional.flow_times(mesh, t, n, times))
+            self.register_buffer("times", time_grid.sample_times(mesh, t, n, times))
             t = n = None
         else:
             # A mesh-free layer with t keeps it and picks n per mesh (when not given).

@@ -6,13 +6,8 @@ face_dot ([v]•ᵀ) |F|×3|F|, face_scale ([v]•) 3|F|×|F|, rotation (J) 3|F|
 edge_operator (E) 3|F|×|V|, covariant_derivative (D_v) |V|×|V|.
 """
 from ..sparse import csr_tensor
-from .derivation import (
-    CovariantDerivative,
-    NonTangentFieldWarning,
-    check_tangent,
-    covariant_derivative,
-    tangent_defect,
-)
+from ..field_checks import NonTangentFieldWarning, check_tangent, tangent_defect
+from .derivation import CovariantDerivative, covariant_derivative
 from .averaging import face_to_vertex
 from .cross_products import cross_product_matrices, rotation
 from .divergence import div

@@ -16,71 +16,13 @@ for a discretely divergence-free field such as J grad f; constants are in its ke
 the map from the 9|F| face-corner pairs to their CSR slots and the geometric factors
 once per mesh, so a new D_v costs one batched dot product and one segment sum.
 """
-import warnings
-
 import torch
 
 from .._gather import gather_rows
+from ..field_checks import check_face_field, check_tangent
 from ..sparse import csr_tensor
 from .averaging import face_to_vertex_weights
 from .gradient import hat_gradients
-
-# Relative size of a face's normal component |⟨v_f, N_f⟩| / |v_f| above which a field
-# counts as not tangent: far above rounding, far below any intended normal part.
-_TANGENT_TOLERANCE = {torch.float64: 1e-8, torch.float32: 1e-4}
-
-
-class NonTangentFieldWarning(UserWarning):
-    """A face field had a component along the face normals, which was discarded."""
-
-
-def check_face_field(mesh, v, *, name="v"):
-    """Raise a clear error unless ``v`` is a finite (|F|, 3) float tensor matching ``mesh``."""
-    if not isinstance(v, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor of shape ({mesh.n_faces}, 3), got {type(v).__name__}")
-    if v.shape != (mesh.n_faces, 3):
-        raise ValueError(f"{name} must have shape (|F|, 3) = ({mesh.n_faces}, 3), got {tuple(v.shape)}")
-    if v.dtype != mesh.dtype:
-        raise TypeError(f"{name} has dtype {v.dtype} but the mesh is {mesh.dtype}; convert one of them (mesh.to(dtype=...))")
-    if v.device != mesh.device:
-        raise ValueError(f"{name} is on {v.device} but the mesh is on {mesh.device}")
-    finite = torch.isfinite(v).all(dim=1)
-    if not bool(finite.all()):
-        bad = torch.nonzero(~finite).flatten()
-        raise ValueError(f"{name} has NaN or inf on {bad.numel()} faces, first: {bad[:5].tolist()}")
-
-
-def tangent_defect(mesh, v):
-    """(|F|,): |⟨v_f, N_f⟩| / |v_f| (0 where v_f = 0)."""
-    normal = (v * mesh.face_normals).sum(1).abs()
-    return normal / torch.linalg.vector_norm(v, dim=1).clamp_min(torch.finfo(v.dtype).tiny)
-
-
-def check_tangent(mesh, v, *, strict=False, name="v"):
-    """Warn (or raise with ``strict=True``) when ``v`` is not tangent to the faces.
-
-    Returns the number of non-tangent faces.
-    """
-    defect = tangent_defect(mesh, v.detach())
-    tolerance = _TANGENT_TOLERANCE[v.dtype]
-    off = defect > tolerance
-    n_off = int(off.sum())
-    if n_off:
-        first = torch.nonzero(off).flatten()[:5].tolist()
-        message = (
-            f"{name} is not tangent on {n_off} of {mesh.n_faces} faces (largest |<v,N>|/|v| = "
-            f"{float(defect.max()):.3g} > {tolerance:g}; first faces {first})"
-        )
-        if strict:
-            raise ValueError(message)
-        warnings.warn(
-            message + "; its normal component does not enter D_v and was discarded "
-            "(project with torchflow.fields.project to silence this)",
-            NonTangentFieldWarning,
-            stacklevel=3,
-        )
-    return n_off
-
 
 class CovariantDerivative:
     """Builds D_v = I_FV [v]•ᵀ grad for many fields on one mesh.

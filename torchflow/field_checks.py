@@ -1,0 +1,81 @@
+"""Checks of the face fields every public function takes: (|F|, 3), the mesh's dtype and
+device, finite, tangent. One convention: a wrong type or dtype is a TypeError, a wrong
+shape, device or value a ValueError, and nothing is cast or moved behind the caller's back.
+"""
+import warnings
+
+import torch
+
+# Relative size of a face's normal component |⟨v_f, N_f⟩| / |v_f| above which a field
+# counts as not tangent: far above rounding, far below any intended normal part.
+_TANGENT_TOLERANCE = {torch.float64: 1e-8, torch.float32: 1e-4}
+
+
+class NonTangentFieldWarning(UserWarning):
+    """A face field had a component along the face normals, which was discarded."""
+
+
+def check_face_field(mesh, v, *, name="v", finite=True):
+    """Raise a clear error unless ``v`` is an (|F|, 3) tensor of the mesh's dtype and device
+    (and, with ``finite``, without NaN or inf)."""
+    if not isinstance(v, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape ({mesh.n_faces}, 3), got {type(v).__name__}")
+    if v.shape != (mesh.n_faces, 3):
+        raise ValueError(f"{name} must have shape (|F|, 3) = ({mesh.n_faces}, 3), got {tuple(v.shape)}")
+    if v.dtype != mesh.dtype:
+        raise TypeError(f"{name} has dtype {v.dtype} but the mesh is {mesh.dtype}; convert one of them (mesh.to(dtype=...))")
+    if v.device != mesh.device:
+        raise ValueError(f"{name} is on {v.device} but the mesh is on {mesh.device}")
+    if not finite:
+        return
+    finite_faces = torch.isfinite(v).all(dim=1)
+    if not bool(finite_faces.all()):
+        bad = torch.nonzero(~finite_faces).flatten()
+        raise ValueError(f"{name} has NaN or inf on {bad.numel()} faces, first: {bad[:5].tolist()}")
+
+
+def tangent_defect(mesh, v):
+    """(|F|,): |⟨v_f, N_f⟩| / |v_f| (0 where v_f = 0)."""
+    normal = (v * mesh.face_normals).sum(1).abs()
+    return normal / torch.linalg.vector_norm(v, dim=1).clamp_min(torch.finfo(v.dtype).tiny)
+
+
+def check_tangent(mesh, v, *, strict=False, name="v"):
+    """Warn (or raise with ``strict=True``) when ``v`` is not tangent to the faces.
+
+    Returns the number of non-tangent faces.
+    """
+    defect = tangent_defect(mesh, v.detach())
+    tolerance = _TANGENT_TOLERANCE[v.dtype]
+    off = defect > tolerance
+    n_off = int(off.sum())
+    if n_off:
+        first = torch.nonzero(off).flatten()[:5].tolist()
+        message = (
+            f"{name} is not tangent on {n_off} of {mesh.n_faces} faces (largest |<v,N>|/|v| = "
+            f"{float(defect.max()):.3g} > {tolerance:g}; first faces {first})"
+        )
+        if strict:
+            raise ValueError(message)
+        warnings.warn(
+            message + "; its normal component does not enter D_v and was discarded "
+            "(project with torchflow.fields.project to silence this)",
+            NonTangentFieldWarning,
+            stacklevel=3,
+        )
+    return n_off
+
+
+
+
+def check_vertex_function(mesh, f, *, name="f"):
+    """Raise a clear error unless ``f`` is a (|V|,) or (|V|, k) tensor of the mesh's dtype and device."""
+    if not isinstance(f, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor of shape (|V|,) = ({mesh.n_vertices},) or (|V|, k), "
+                        f"got {type(f).__name__}")
+    if f.ndim not in (1, 2) or f.shape[0] != mesh.n_vertices:
+        raise ValueError(f"{name} must have shape (|V|,) = ({mesh.n_vertices},) or (|V|, k), got {tuple(f.shape)}")
+    if f.dtype != mesh.dtype:
+        raise TypeError(f"{name} has dtype {f.dtype} but the mesh is {mesh.dtype}; convert one of them")
+    if f.device != mesh.device:
+        raise ValueError(f"{name} is on {f.device} but the mesh is on {mesh.device}")

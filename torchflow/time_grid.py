@@ -1,0 +1,71 @@
+"""The sample times of a flow: ``linspace(0, t, n)`` with the thesis's default n, or given times.
+
+One rule for :func:`torchflow.flowlines` and the layers of :mod:`torchflow.nn`:
+t a finite real number, n an integer ≥ 2 (default round(300 |t| / r_M), at least 2),
+or explicit finite 1-D ``times`` instead of both.
+"""
+import math
+import numbers
+
+import torch
+
+#: Samples per flowline per unit of t / r_M (thesis ch. 5: n r_M / t ≈ 300 is ample).
+SAMPLES_PER_CHARACTERISTIC_LENGTH = 300
+
+
+def default_sample_count(mesh, t):
+    """n = round(300 · |t| / r_M), at least 2 (the thesis's rule)."""
+    return max(2, round(SAMPLES_PER_CHARACTERISTIC_LENGTH * abs(t) / mesh.characteristic_length))
+
+
+def check_grid(t=None, n=None, times=None):
+    """Validate a grid without a mesh: t finite, n an integer ≥ 2, or finite 1-D times.
+
+    Returns
+    -------
+    (t, n, times)
+        t a float (or None), n an int (or None), times a tensor (float64 unless given
+        as a float tensor) or None.
+    """
+    if times is None:
+        if t is None:
+            raise ValueError("give the flow time t or explicit times (e.g. t = 0.1 * mesh.characteristic_length)")
+        if isinstance(t, torch.Tensor):
+            if t.numel() != 1:
+                raise ValueError(f"t must be a single number, got a tensor of shape {tuple(t.shape)}")
+            t = t.item()
+        if isinstance(t, bool) or not isinstance(t, numbers.Real):
+            raise TypeError(f"t must be a real number, got {type(t).__name__}")
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t}")
+        if n is not None:
+            if isinstance(n, bool) or not isinstance(n, numbers.Real) or int(n) != n:
+                raise TypeError(f"n must be an integer, got {n!r}")
+            if n < 2:
+                raise ValueError(f"n must be at least 2 (the start and the end), got {n}")
+            n = int(n)
+        return float(t), n, None
+    if t is not None or n is not None:
+        raise ValueError("give either t (and optionally n) or times, not both")
+    if not isinstance(times, torch.Tensor):
+        times = torch.as_tensor(times, dtype=torch.float64)
+    if times.ndim != 1 or times.numel() == 0:
+        raise ValueError(f"times must be a non-empty 1-D sequence, got shape {tuple(times.shape)}")
+    if not bool(torch.isfinite(times).all()):
+        raise ValueError("times must be finite")
+    return None, None, times
+
+
+def sample_times(mesh, t=None, n=None, times=None, *, check_memory=None):
+    """(n,) times of the mesh's dtype and device: ``linspace(0, t, n)`` or ``times``.
+
+    ``check_memory(n)``, when given, runs before the grid is allocated (n = 1e11 must be
+    refused, not allocated).
+    """
+    t, n, times = check_grid(t, n, times)
+    if times is not None:
+        return times.to(dtype=mesh.dtype, device=mesh.device)
+    n = default_sample_count(mesh, t) if n is None else n
+    if check_memory is not None:
+        check_memory(n)
+    return torch.linspace(0.0, t, n, dtype=mesh.dtype, device=mesh.device)
