@@ -59,18 +59,26 @@ def _advance(bar, next_name=None):
         bar.set_description(next_name)
 
 
-def _load_mesh(path):
-    from .mesh import TriMesh
+@contextlib.contextmanager
+def _reading(path):
+    """Turn what reading a mesh file raises into one-line CommandErrors naming the file."""
     from .validation import MeshError
 
     try:
-        return TriMesh.load(path)
+        yield
     except (FileNotFoundError, IsADirectoryError) as error:
         raise CommandError(str(error)) from None
     except MeshError as error:
         raise CommandError(f"{path}: {error}") from None
     except (OSError, UnicodeDecodeError, ValueError, IndexError) as error:
         raise CommandError(f"cannot read {path}: {error}") from None
+
+
+def _load_mesh(path):
+    from .mesh import TriMesh
+
+    with _reading(path):
+        return TriMesh.load(path)
 
 
 def _check_output(option, path, suffixes, inputs):
@@ -335,18 +343,12 @@ def _flow(args):
 
 def _info(args):
     from .mesh import TriMesh
-    from .validation import MeshError, mesh_report
+    from .validation import mesh_report
 
     path = Path(args.mesh)
-    try:
+    with _reading(path):
         mesh = TriMesh.load(path, validate=False)
         report = mesh_report(mesh.vertices, mesh.faces)
-    except (FileNotFoundError, IsADirectoryError) as error:
-        raise CommandError(str(error)) from None
-    except MeshError as error:
-        raise CommandError(f"{path}: {error}") from None
-    except (OSError, UnicodeDecodeError, ValueError, IndexError) as error:
-        raise CommandError(f"cannot read {path}: {error}") from None
     print(f"{path.name}")
     for note in mesh.load_notes:
         print(f"note: {note}")
