@@ -8,7 +8,7 @@ import functools
 
 import torch
 
-from .problem import Operator
+from .linear_operator import Operator
 from .transpose import TransposedOperator, transposed_csr
 
 

@@ -4,7 +4,7 @@ A method solves a validated :class:`~.problem.Problem`::
 
     solve(problem, tol, **options) -> (result, info)
 
-* ``problem.operator`` is A as a counting :class:`~.problem.Operator`, ``problem.B``
+* ``problem.operator`` is A as a counting :class:`~.linear_operator.Operator`, ``problem.B``
   is (n, k), and ``problem.sweeps`` are the grid's times on each side of 0, outward;
 * ``result`` is (len(t), n, k), written into ``problem.new_result()`` (the caller's
   ``out`` when one was given); ``info`` is an :class:`~.info.ExpmInfo`;

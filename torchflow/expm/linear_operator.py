@@ -1,0 +1,209 @@
+"""A as a linear operator that counts its products: sparse CSR, dense or matrix-free.
+
+One call of :meth:`Operator.matmul` with an (n, k) block is one product, whatever k is.
+A CSR A is applied with 32-bit indices where they fit, and a complex CSR as two real
+ones (:class:`SplitComplexCSR`), the faster forms on the CPU.
+"""
+import torch
+
+from ..sparse import coo_to_csr, csr_rows, csr_tensor, unchecked_csr
+
+
+class Operator:
+    """``A`` as a linear operator that counts its products.
+
+    One call of :meth:`matmul` with an (n, k) matrix is one product, whatever k is.
+
+    Parameters
+    ----------
+    A : torch sparse CSR / COO tensor, dense tensor, or object with ``shape`` and ``matmul``/``@``
+        COO input is converted to CSR once here.
+    """
+
+    def __init__(self, A):
+        if isinstance(A, torch.Tensor):
+            if A.layout == torch.sparse_coo:
+                A = coo_to_csr(A)
+                self.kind = "sparse"
+            elif A.layout == torch.sparse_csr:
+                self.kind = "sparse"
+            elif A.layout == torch.strided:
+                self.kind = "dense"
+            else:
+                raise TypeError(f"A has unsupported sparse layout {A.layout}; use CSR, COO or a dense tensor")
+        elif type(A).__module__.startswith("numpy"):
+            raise TypeError(
+                "A must be a torch tensor (dense, sparse CSR or COO) or a linear operator; got a numpy "
+                "array: convert it with torch.as_tensor"
+            )
+        elif hasattr(A, "shape") and (hasattr(A, "matmul") or hasattr(A, "__matmul__")):
+            self.kind = "operator"
+        else:
+            raise TypeError(
+                "A must be a torch tensor (dense, sparse CSR or COO) or a linear operator with "
+                f"`.shape` and `matmul(X)` / `@`; got {type(A).__name__}"
+            )
+        shape = tuple(A.shape)
+        if len(shape) != 2:
+            raise ValueError(f"A must be 2-D, got shape {shape}")
+        if shape[0] != shape[1]:
+            raise ValueError(f"A must be square, got shape {shape}")
+        self.A = A
+        self.n = shape[0]
+        self.dtype = getattr(A, "dtype", None)
+        self.device = getattr(A, "device", None)
+        self.matvecs = 0
+        self.operand_dtype = None
+        self.promoted_values = None
+        self.product_matrix = product_form(A) if self.kind == "sparse" else A
+
+    def matmul(self, X):
+        """A @ X for X of shape (n, k); counts one product."""
+        self.matvecs += 1
+        if self.kind == "operator":
+            own = self.operand_dtype
+            if own is None:
+                return self._apply(X)
+            if not own.is_complex:
+                # A real operator on a complex block: real and imaginary parts as 2k real columns.
+                n, k = X.shape
+                real = self._apply(torch.view_as_real(X).reshape(n, 2 * k).to(own))
+                return torch.view_as_complex(real.to(self.dtype.to_real()).reshape(n, k, 2).contiguous())
+            return self._apply(X.to(own)).to(self.dtype)
+        if isinstance(self.product_matrix, SplitComplexCSR):
+            return self.product_matrix.mm(X)
+        return self.product_matrix @ X
+
+    def _apply(self, X):
+        return self.A.matmul(X) if hasattr(self.A, "matmul") else self.A @ X
+
+    def promote(self, dtype):
+        """Make A act in the complex ``dtype`` (differentiably for stored A).
+
+        A stored A is converted; a matrix-free one keeps its own dtype, and a real one
+        takes the real and imaginary parts of a complex block as separate columns.
+        """
+        if self.dtype == dtype:
+            return
+        if self.kind == "dense":
+            self.A = self.product_matrix = self.A.to(dtype)
+        elif self.kind == "sparse":
+            # torch's CSR .to() has no backward; rebuilding from the values keeps the pattern's gradient.
+            # The promoted values, not A.values(), carry the gradient: a complex CSR's values
+            # view has no real part for the backward of .to() to take.
+            self.promoted_values = self.A.values().to(dtype)
+            self.A = csr_tensor(self.A.crow_indices(), self.A.col_indices(), self.promoted_values, self.A.shape)
+            self.product_matrix = product_form(self.A)
+        else:
+            self.operand_dtype = self.dtype  # applied in its own dtype (see matmul)
+        self.dtype = dtype
+
+    def matmul_into(self, X, out):
+        """``out`` ← A @ X for X and ``out`` of shape (n, k); counts one product.
+
+        A stored A writes straight into ``out``: no new (n, k) buffer per product.
+        """
+        if self.kind == "operator":
+            return out.copy_(self.matmul(X))
+        self.matvecs += 1
+        if isinstance(self.product_matrix, SplitComplexCSR):
+            return self.product_matrix.mm(X, out=out)
+        return torch.mm(self.product_matrix, X, out=out)
+
+    def values(self):
+        """The stored entries (for finiteness checks), or None for a matrix-free operator."""
+        if self.kind == "sparse":
+            return self.A.values()
+        if self.kind == "dense":
+            return self.A
+        return None
+
+    def _coordinates(self):
+        """(rows, cols, values) of the stored entries of a sparse CSR A."""
+        crow = self.A.crow_indices()
+        return csr_rows(crow), self.A.col_indices(), self.A.values()
+
+    def trace(self):
+        """tr(A) as a 0-d tensor, or None for a matrix-free operator."""
+        if self.kind == "dense":
+            return torch.diagonal(self.A).sum()
+        if self.kind == "sparse":
+            rows, cols, values = self._coordinates()
+            return torch.where(rows == cols, values, torch.zeros_like(values)).sum()
+        return None
+
+    def shifted_norm1(self, shift):
+        """‖A − shift·I‖₁ (max column sum of |entries|) as a 0-d tensor, None if matrix-free."""
+        if self.kind == "dense":
+            eye = torch.eye(self.n, dtype=self.A.dtype, device=self.A.device)
+            return (self.A - shift * eye).abs().sum(0).max()
+        if self.kind == "sparse":
+            rows, cols, values = self._coordinates()
+            on_diagonal = rows == cols
+            shifted = torch.where(on_diagonal, values - shift, values).abs()
+            column_sums = torch.zeros(self.n, dtype=shifted.dtype, device=values.device)
+            column_sums.index_add_(0, cols, shifted)
+            # Columns without a stored diagonal entry still carry |shift| on it.
+            has_diagonal = torch.zeros(self.n, dtype=torch.bool, device=values.device)
+            has_diagonal[cols[on_diagonal]] = True
+            column_sums = column_sums + torch.where(has_diagonal, 0.0, float(abs(shift)))
+            return column_sums.max() if self.n else column_sums.new_zeros(())
+        return None
+
+    def to_dense(self):
+        """A as a dense (n, n) tensor (a matrix-free operator is applied to the identity)."""
+        if self.kind == "dense":
+            return self.A
+        if self.kind == "sparse":
+            return self.A.to_dense()
+        return self.matmul(torch.eye(self.n, dtype=self.dtype, device=self.device))
+
+
+def product_form(A):
+    """The CSR A with 32-bit indices when they fit, detached: for products only.
+
+    Sparse × dense products read an index per stored entry; 32-bit indices make them
+    about 25% faster on the CPU (|V| = 163842, 3 columns: 1.9 ms instead of 2.5 ms).
+    A complex A becomes a :class:`SplitComplexCSR`.
+    """
+    if A.crow_indices().dtype == torch.int32 or max(A.shape[0], A.values().numel()) >= 2**31 - 1:
+        crow, col = A.crow_indices(), A.col_indices()
+    else:
+        crow, col = A.crow_indices().to(torch.int32), A.col_indices().to(torch.int32)
+    if A.values().is_complex():
+        return SplitComplexCSR(crow, col, A.values().detach(), A.shape)
+    return unchecked_csr(crow, col, A.values().detach(), A.shape)
+
+
+class SplitComplexCSR:
+    """A complex CSR as two real ones, A = A_re + i A_im (a part that is all zero is left out).
+
+    A X = A_re X + i A_im X, each a real sparse product with the (n, 2k) real view of X:
+    torch's complex sparse × dense product is about 4× slower on the CPU (n = 65536, 5
+    entries a row, one column: 9 ms against 2.3 ms for a real product with 2 columns).
+    """
+
+    def __init__(self, crow, col, values, shape):
+        values = values.clone()  # the values of a CSR have no real/imaginary views
+        self.parts = [
+            (unchecked_csr(crow, col, part.contiguous(), shape), factor)
+            for part, factor in ((values.real, 1), (values.imag, 1j))
+            if bool(part.ne(0).any())
+        ]
+
+    def mm(self, X, out=None):
+        """A @ X for a complex (n, k) X, into ``out`` (contiguous) when given."""
+        n, k = X.shape
+        if out is None:
+            out = torch.empty((n, k), dtype=X.dtype, device=X.device)
+        flat = torch.view_as_real(X).reshape(n, 2 * k)
+        target = torch.view_as_real(out).view(n, 2 * k)
+        if not self.parts:
+            return out.zero_()
+        (first, factor), rest = self.parts[0], self.parts[1:]
+        torch.mm(first, flat, out=target)
+        if factor != 1:
+            out.mul_(factor)
+        for part, factor in rest:
+            out.add_(torch.view_as_complex(torch.mm(part, flat).view(n, k, 2)), alpha=factor)
+        return out
