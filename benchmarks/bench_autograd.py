@@ -127,6 +127,7 @@ def _solver(name, mesh):
     from torchdiffeq import odeint, odeint_adjoint
 
     from torchflow import expm_multiply
+    from torchflow.sparse import csr_rows
 
     settings = CONFIGURATIONS[name]
     if "tol" in settings:
@@ -136,9 +137,7 @@ def _solver(name, mesh):
         return solve
 
     def solve(D, X, times):
-        crow = D.crow_indices()
-        rows = torch.repeat_interleave(torch.arange(mesh.n_vertices), crow[1:] - crow[:-1])
-        rhs = _SegmentSum(rows, D.col_indices(), D.values())
+        rhs = _SegmentSum(csr_rows(D.crow_indices()), D.col_indices(), D.values())
         options = dict(rtol=ODE_RTOL, atol=ODE_ATOL, method="dopri5")
         if settings["adjoint"]:
             return odeint_adjoint(rhs, X, times, adjoint_params=(rhs.values,), **options), None
