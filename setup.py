@@ -21,10 +21,14 @@ setup(
         "tqdm>=4.60",
         # trimesh's closest-point queries (distance to the surface) need an R-tree.
         "rtree>=1.0",
+        # torchflow.geodesic's default method: the heat method on an intrinsic Delaunay triangulation.
+        "potpourri3d>=1.0",
     ],
     extras_require={
         "viz": VIZ,
-        "dev": VIZ + ["pytest>=7"],
+        # Exact geodesics (torchflow.geodesic method="exact"; the locality experiment's default).
+        "exact": ["tvb-gdist>=2.1"],
+        "dev": VIZ + ["pytest>=7", "tvb-gdist>=2.1"],
     },
     entry_points={"console_scripts": ["torchflow=torchflow.cli:main"]},
 )
