@@ -136,6 +136,9 @@ def test_cached_solver_serves_other_sources_and_scale(sphere):
     first = geodesic_distance(sphere, 0, method="heat")
     again = geodesic_distance(sphere, 0, method="heat")
     assert torch.equal(first, again)
+    assert "heat_geodesic" in sphere.cache
+    sphere.cache.clear("heat_geodesic")
+    assert torch.equal(geodesic_distance(sphere, 0, method="heat"), first)
     scaled = TriMesh(2.0 * sphere.vertices, sphere.faces)
     assert torch.allclose(geodesic_distance(scaled, 0, method="heat"), 2.0 * first, rtol=1e-6, atol=1e-9)
 

@@ -28,10 +28,8 @@ that stays above the straight-line distance on the frog's slivers.
 
 Everything runs on the CPU and is not differentiable: this is precomputation for the
 experiments, not a hot path. The heat methods' precomputation (factorisations, the intrinsic
-triangulation) runs once per mesh and is cached with the mesh; further source sets reuse it.
+triangulation) runs once per mesh and is kept in ``mesh.cache``; further source sets reuse it.
 """
-import weakref
-
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
@@ -46,13 +44,9 @@ __all__ = ["geodesic_distance", "METHODS"]
 #: The methods of ``geodesic_distance``.
 METHODS = ("robust", "heat", "exact")
 
-# mesh -> {method key: solver}. The only state of this module, kept here so that it can move
-# onto the mesh's own cache.
-_CACHE = weakref.WeakKeyDictionary()
-
-
 def _cached(mesh, key, build):
-    solvers = _CACHE.setdefault(mesh, {})
+    """The solver ``key`` of ``mesh``, built by ``build(mesh)`` on first use; kept in ``mesh.cache``."""
+    solvers = mesh.cache.get("heat_geodesic", dict)
     if key not in solvers:
         solvers[key] = build(mesh)
     return solvers[key]

@@ -20,7 +20,7 @@ class MeshCache:
     ENTRIES = {
         "covariant_derivative": "CovariantDerivative.of(mesh): D_v's one-ring CSR pattern and the geometry it reads",
         "lb_eigenpairs": "fields.laplace_beltrami_eigenpairs: the most eigenpairs solved so far, (values, vectors)",
-        "heat_geodesic": "geodesic: the heat method's operators and factorisations",
+        "heat_geodesic": "geodesic: the heat methods' solvers (factorisations, intrinsic triangulations), by method",
     }
     _derived_names = set()
 
