@@ -8,9 +8,10 @@ v_out are the same on both sides (one seed), so the two pictures differ only by 
 The table gives per side |F_in|, the faces of F_in further than 0.6 r_M from p in space (a
 heat-method ball that leaks), the spread of the flowlines (largest distance between
 corresponding samples of any two / r_M: the locality error of Fig. 6.7 for k lines) and their
-extent (furthest geodesic distance from p, exact, / r_M).
+extent (furthest geodesic distance from p, exact, / r_M), and the spread when the same
+fields agree out to 0.6 r_M instead of d (how much of it comes from beyond d).
 
-    python benchmarks/experiments/locality_pictures.py                 # frog 581, cat 5020
+    python benchmarks/experiments/locality_pictures.py                 # frog 581, cat 3903
     python benchmarks/experiments/locality_pictures.py --centres teddy:4686 --flowlines 20
     python benchmarks/experiments/locality_pictures.py --quick         # bunny 0, 3 flowlines, small, matplotlib
 """
@@ -31,8 +32,8 @@ from torchflow.geodesic import geodesic_distance  # noqa: E402
 from torchflow.viz import render  # noqa: E402
 
 #: Default centres: the frog vertex where the plain heat method's distance goes negative
-#: (geodesic_comparison.py) and a cat vertex of the locality experiment's seed 0.
-CENTRES = ("frog:581", "cat:5020")
+#: (geodesic_comparison.py) and the cat's worst centre of locality.py (seed 2).
+CENTRES = ("frog:581", "cat:3903")
 METHODS = ("heat", "exact")
 SAMPLES = 30
 #: The picture shows the mesh within this distance of p in space (r_M).
@@ -94,6 +95,10 @@ def main(argv=None):
             ball = (distance[mesh.faces] < RADIUS * r_M).any(1)
             lines = centre_flowlines(mesh, centre, ball, gradients, args.seed, count, operator)
             spread = (lines.unsqueeze(1) - lines.unsqueeze(2)).norm(dim=3).amax() / r_M
+            # The same fields, agreeing out to REACH: how much of the spread comes from beyond d.
+            wide = centre_flowlines(mesh, centre, (distance[mesh.faces] < REACH * r_M).any(1), gradients, args.seed,
+                                    count, operator)
+            wide_spread = (wide.unsqueeze(1) - wide.unsqueeze(2)).norm(dim=3).amax() / r_M
             reach = extents(mesh, mesh.to_trimesh(), lines.permute(1, 0, 2).unsqueeze(2), exact.unsqueeze(0))[0] / r_M
             image = render(
                 local, lines, ball[kept].double(), camera=camera.numpy(), size=size, cmap="coolwarm", clim=(0, 1),
@@ -102,6 +107,7 @@ def main(argv=None):
             )
             images.append(np.asarray(image))
             rows.append([name, centre, method, int(ball.sum()), int((ball & far).sum()), f"{spread:.2e}",
+                         f"{wide_spread:.2e}",
                          f"{reach:.2f}" if torch.isfinite(reach) else f"> {REACH}", count, image.backend])
         png = args.out / f"locality_{name}_{centre}.png"
         imsave(png, np.concatenate(images, 1))
@@ -112,7 +118,7 @@ def main(argv=None):
         f"t = 0.2 r_M, n = {SAMPLES}. Images: locality_<mesh>_<vertex>.png (mesh within {VIEW} r_M of the centre).",
         "",
         *markdown_table(["mesh", "centre", "F_in by", "|F_in|", f"faces of F_in > {REACH} r_M away", "spread / r_M",
-                         "extent / r_M", "flowlines", "renderer"], rows),
+                         f"spread, F_in to {REACH} r_M", "extent / r_M", "flowlines", "renderer"], rows),
     ])
     return rows
 
