@@ -26,7 +26,7 @@ from matplotlib.image import imsave
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
 from common import command_line, markdown_table, parser, write_report  # noqa: E402
 from locality import RADIUS, REACH, extents, load, random_lb_fields  # noqa: E402
-from torchflow import CovariantDerivative, FlowlineEscapeWarning, TriMesh, fields, flowlines  # noqa: E402
+from torchflow import CovariantDerivative, FlowlineEscapeWarning, MeshWarning, TriMesh, fields, flowlines  # noqa: E402
 from torchflow.fields.spectral import eigenfunction_gradients  # noqa: E402
 from torchflow.geodesic import geodesic_distance  # noqa: E402
 from torchflow.viz import render  # noqa: E402
@@ -60,7 +60,10 @@ def neighbourhood(mesh, centre, radius):
     near = (mesh.vertices - mesh.vertices[centre]).norm(dim=1) < radius
     kept = torch.nonzero(near[mesh.faces].all(1)).squeeze(1)
     members, faces = torch.unique(mesh.faces[kept], return_inverse=True)
-    return TriMesh(mesh.vertices[members], faces, dtype=mesh.dtype), kept
+    with warnings.catch_warnings():
+        # The piece has the whole mesh's fold-overs (frog), already known.
+        warnings.simplefilter("ignore", MeshWarning)
+        return TriMesh(mesh.vertices[members], faces, dtype=mesh.dtype), kept
 
 
 def main(argv=None):
