@@ -11,7 +11,7 @@ corresponding samples of any two / r_M: the locality error of Fig. 6.7 for k lin
 extent (furthest geodesic distance from p, exact, / r_M), and the spread when the same
 fields agree out to 0.6 r_M instead of d (how much of it comes from beyond d).
 
-    python benchmarks/experiments/locality_pictures.py                 # frog 581, cat 3903
+    python benchmarks/experiments/locality_pictures.py                 # the CENTRES below
     python benchmarks/experiments/locality_pictures.py --centres teddy:4686 --flowlines 20
     python benchmarks/experiments/locality_pictures.py --quick         # bunny 0, 3 flowlines, small, matplotlib
 """
@@ -32,22 +32,28 @@ from torchflow.geodesic import geodesic_distance  # noqa: E402
 from torchflow.viz import render  # noqa: E402
 
 #: Default centres: the frog vertex where the plain heat method's distance goes negative
-#: (geodesic_comparison.py) and the cat's worst centre of locality.py (seed 2).
-CENTRES = ("frog:581", "cat:3903")
+#: (geodesic_comparison.py) and the worst centres of locality.py on cat, teddy and bunny (the
+#: bunny's also on its subdivision, where the original vertices keep their ids).
+CENTRES = ("frog:581", "cat:3903", "teddy:6972", "bunny:2007", "bunny-sub1:2007")
 METHODS = ("heat", "exact")
 SAMPLES = 30
 #: The picture shows the mesh within this distance of p in space (r_M).
 VIEW = 1.0
 
 
-def centre_flowlines(mesh, centre, ball, gradients, seed, count, operator):
-    """(n, count, 3) flowlines from ``centre`` of v_in ∪ v_out_j, the fields drawn from ``seed``."""
+def centre_flowlines(mesh, centre, ball, gradients, seed, count, operator, inner=None):
+    """(n, count, 3) flowlines from ``centre`` of v_in ∪ v_out_j, the fields drawn from ``seed``.
+
+    v_in is normalized on ``ball`` and used on ``inner`` (default ``ball``; a larger set makes
+    the fields agree further out without changing v_in), v_out_j on the other faces.
+    """
     generator = np.random.default_rng(seed)
-    outside = ~ball
+    inner = ball if inner is None else inner
+    outside = ~inner
     v_in = fields.normalize(mesh, random_lb_fields(mesh, gradients, generator, 1)[0], faces=ball)[0]
     lines = []
     for v_out in random_lb_fields(mesh, gradients, generator, count):
-        v = v_in * ball.unsqueeze(1) + fields.normalize(mesh, v_out, faces=outside)[0] * outside.unsqueeze(1)
+        v = v_in * inner.unsqueeze(1) + fields.normalize(mesh, v_out, faces=outside)[0] * outside.unsqueeze(1)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FlowlineEscapeWarning)
             flow = flowlines(mesh, v, 0.2 * mesh.characteristic_length, SAMPLES, operator=operator)
@@ -99,8 +105,8 @@ def main(argv=None):
             lines = centre_flowlines(mesh, centre, ball, gradients, args.seed, count, operator)
             spread = (lines.unsqueeze(1) - lines.unsqueeze(2)).norm(dim=3).amax() / r_M
             # The same fields, agreeing out to REACH: how much of the spread comes from beyond d.
-            wide = centre_flowlines(mesh, centre, (distance[mesh.faces] < REACH * r_M).any(1), gradients, args.seed,
-                                    count, operator)
+            wide = centre_flowlines(mesh, centre, ball, gradients, args.seed, count, operator,
+                                    inner=(distance[mesh.faces] < REACH * r_M).any(1))
             wide_spread = (wide.unsqueeze(1) - wide.unsqueeze(2)).norm(dim=3).amax() / r_M
             reach = extents(mesh, mesh.to_trimesh(), lines.permute(1, 0, 2).unsqueeze(2), exact.unsqueeze(0))[0] / r_M
             image = render(
