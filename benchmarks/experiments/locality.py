@@ -161,7 +161,7 @@ def plot_error_against_extent(results, path):
     ax.set_yscale("log")
     ax.set_xlabel("extent of the flowlines / d")
     ax.set_ylabel("locality error / $r_M$")
-    ax.set_title(f"locality error against how far the flowline gets (d = {RADIUS} r_M)")
+    ax.set_title(f"locality error against extent, d = {RADIUS} r_M")
     ax.legend(frameon=False, fontsize=7, markerscale=2)
     ax.grid(True, alpha=0.3)
     path.parent.mkdir(parents=True, exist_ok=True)
