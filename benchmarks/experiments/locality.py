@@ -1,4 +1,4 @@
-"""Locality of the functional flowlines (Figs. 6.7–6.8).
+"""Locality of the functional flowlines (Fig. 6.7; single vertices, Fig. 6.8: locality_pictures.py).
 
 For a random vertex p of a mesh, the faces near p, F_in = {faces with a vertex at geodesic
 distance < d = 0.4 r_M from p}, carry one random field v_in (v_LB normalized on F_in); the other
