@@ -23,8 +23,9 @@
     optionally only out to ``max_distance``: the reference for small geodesic balls.
 
 Measured against ``"exact"`` on the shared meshes (benchmarks/experiments/geodesic_comparison.py,
-table in benchmarks/RESULTS.md): ``"robust"`` is the more accurate heat method and the only one
-that stays above the straight-line distance on the frog's slivers.
+table in benchmarks/RESULTS.md): both heat methods are off by 2–3 % of r_M on the balls of radius
+0.6 r_M of four clean meshes, alike; on the frog's slivers the plain one goes negative and puts
+28× more faces wrongly into a ball of radius 0.4 r_M than ``"robust"``, which is also the faster.
 
 Everything runs on the CPU and is not differentiable: this is precomputation for the
 experiments, not a hot path. The heat methods' precomputation (factorisations, the intrinsic
@@ -43,6 +44,7 @@ __all__ = ["geodesic_distance", "METHODS"]
 
 #: The methods of ``geodesic_distance``.
 METHODS = ("robust", "heat", "exact")
+
 
 def _cached(mesh, key, build):
     """The solver ``key`` of ``mesh``, built by ``build(mesh)`` on first use; kept in ``mesh.cache``."""
@@ -135,10 +137,10 @@ class _RobustSolver:
 def _exact(vertices, sources, limit, distance):
     """Fill ``distance`` (|V|,) with the exact distance (tvb-gdist), inf beyond ``limit``.
 
-    gdist rebuilds its mesh on every call, which costs more than a small ball's propagation,
-    so with a finite ``limit`` it gets only the faces a geodesic shorter than ``limit`` can
-    cross: a point of such a geodesic is within ``limit`` of a source in space, so a face it
-    crosses has a corner within ``limit`` plus the face's longest edge. Every distance up to
+    gdist rebuilds its mesh on every call, so with a finite ``limit`` it gets only the faces a
+    geodesic shorter than ``limit`` can cross (frog, 0.6 r_M: 0.17 s per source instead of 0.25 s):
+    a point of such a geodesic is within ``limit`` of a source in space, so a face it crosses has a
+    corner within ``limit`` plus the face's longest edge. Every distance up to
     ``limit`` is the whole mesh's.
     """
     gdist = _import("gdist", "tvb-gdist", "exact")
