@@ -3,8 +3,10 @@
 import importlib.util
 
 import pytest
+import torch
 
 from helpers import SHARED_MESHES, load_script
+from torchflow import meshes
 
 
 # name -> (extra arguments that make the run smaller still, outputs, shared meshes it needs,
@@ -44,3 +46,31 @@ def test_experiment_quick_run_writes_plot_and_table(name, tmp_path):
         assert (tmp_path / output).stat().st_size > 0
     table = (tmp_path / f"{name}.md").read_text()
     assert "|---|" in table
+
+
+def test_locality_extent_is_the_furthest_distance_a_line_reaches():
+    locality = load("locality")
+    grid = meshes.grid(10, 10)  # [-0.5, 0.5]², vertices 0.1 apart
+    centre = int(grid.vertices.norm(dim=1).argmin())
+    distances = (grid.vertices - grid.vertices[centre]).norm(dim=1).unsqueeze(0)
+    # One line along x, a little above the plane: projected onto it, the furthest sample is 0.3 away.
+    x = torch.tensor([0.0, 0.1, 0.25, 0.3, 0.2], dtype=grid.dtype)
+    line = torch.stack([x, torch.zeros_like(x), torch.full_like(x, 0.01)], 1)
+    extent = locality.extents(grid, grid.to_trimesh(), line.view(1, -1, 1, 3), distances)
+    assert extent.shape == (1,)
+    assert abs(float(extent) - 0.3) < 1e-9
+    # A sample on a face with a corner beyond the propagation is beyond it too.
+    far = distances.clone()
+    far[0, (grid.vertices[:, 0] > 0.25) & (grid.vertices[:, 1].abs() < 0.15)] = torch.inf
+    assert torch.isinf(locality.extents(grid, grid.to_trimesh(), line.view(1, -1, 1, 3), far)).all()
+
+
+def test_locality_batches_are_far_apart_in_space():
+    locality = load("locality")
+    points = torch.tensor([[0.0, 0, 0], [0.5, 0, 0], [1.2, 0, 0], [2.5, 0, 0], [0.1, 0, 0]], dtype=torch.float64)
+    groups = locality.batches(points, 1.0)
+    assert sorted(i for group in groups for i in group) == list(range(len(points)))
+    for group in groups:
+        gaps = torch.cdist(points[group], points[group])
+        assert (gaps[~torch.eye(len(group), dtype=torch.bool)] >= 1.0).all()
+    assert groups[0] == [0, 2, 3]
