@@ -1,21 +1,29 @@
 """Smoke tests of the chapter-6 experiment scripts: each runs its smallest version and writes its outputs."""
 
+import importlib.util
+
 import pytest
+import torch
 
 from helpers import SHARED_MESHES, load_script
+from torchflow import meshes
 
 
-# name -> (extra arguments that make the run smaller still, outputs, shared meshes it needs)
+# name -> (extra arguments that make the run smaller still, outputs, shared meshes it needs,
+#          optional packages it needs)
 CASES = {
-    "tracing_comparison": (["--levels", "0", "--seeds", "50", "--k", "5"], ["tracing_comparison.png"], ["teddy.off"]),
+    "tracing_comparison": (["--levels", "0", "--seeds", "50", "--k", "5"], ["tracing_comparison.png"], ["teddy.off"], []),
     "surface_distance": (
         ["--cylinders", "2", "--teddy-levels", "0", "--teddy-samples", "50"],
         ["surface_distance_cylinder.png", "surface_distance_teddy.png"],
         ["teddy.off"],
+        [],
     ),
-    "locality": (["--vertices", "3", "--k", "5"], ["locality.png"], ["bunny.obj"]),
-    "singularities": (["--cells", "8"], ["singularities.png", "singularity_saddle.png"], []),
-    "timings": (["--levels", "2", "3"], ["timings.png"], ["bunny.obj", "spot.obj"]),
+    "locality": (["--vertices", "3", "--k", "5"], ["locality.png", "locality_extent.png"], ["bunny.obj"], ["gdist"]),
+    "geodesic_comparison": (["--vertices", "3"], [], ["bunny.obj"], ["gdist", "potpourri3d"]),
+    "locality_pictures": (["--flowlines", "2", "--k", "5"], ["locality_bunny_0.png"], ["bunny.obj"], ["gdist"]),
+    "singularities": (["--cells", "8"], ["singularities.png", "singularity_saddle.png"], [], []),
+    "timings": (["--levels", "2", "3"], ["timings.png"], ["bunny.obj", "spot.obj"], []),
 }
 
 
@@ -25,13 +33,44 @@ def load(name):
 
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_experiment_quick_run_writes_plot_and_table(name, tmp_path):
-    extra, outputs, needed = CASES[name]
+    extra, outputs, needed, modules = CASES[name]
     missing = [mesh for mesh in needed if not (SHARED_MESHES / mesh).is_file()]
     if missing:
         pytest.skip(f"needs {', '.join(missing)} from {SHARED_MESHES}, which is absent")
+    absent = [module for module in modules if importlib.util.find_spec(module) is None]
+    if absent:
+        pytest.skip(f"needs the optional package(s) {', '.join(absent)}")
     rows = load(name).main(["--quick", "--out", str(tmp_path)] + extra)
     assert rows
     for output in outputs:
         assert (tmp_path / output).stat().st_size > 0
     table = (tmp_path / f"{name}.md").read_text()
     assert "|---|" in table
+
+
+def test_locality_extent_is_the_furthest_distance_a_line_reaches():
+    locality = load("locality")
+    grid = meshes.grid(10, 10)  # [-0.5, 0.5]², vertices 0.1 apart
+    centre = int(grid.vertices.norm(dim=1).argmin())
+    distances = (grid.vertices - grid.vertices[centre]).norm(dim=1).unsqueeze(0)
+    # One line along x, a little above the plane: projected onto it, the furthest sample is 0.3 away.
+    x = torch.tensor([0.0, 0.1, 0.25, 0.3, 0.2], dtype=grid.dtype)
+    line = torch.stack([x, torch.zeros_like(x), torch.full_like(x, 0.01)], 1)
+    extent = locality.extents(grid, grid.to_trimesh(), line.view(1, -1, 1, 3), distances)
+    assert extent.shape == (1,)
+    assert abs(float(extent) - 0.3) < 1e-9
+    # A sample on a face with a corner beyond the propagation is beyond it too.
+    far = distances.clone()
+    far[0, (grid.vertices[:, 0] > 0.25) & (grid.vertices[:, 1].abs() < 0.15)] = torch.inf
+    assert torch.isinf(locality.extents(grid, grid.to_trimesh(), line.view(1, -1, 1, 3), far)).all()
+
+
+def test_locality_batches_are_far_apart_in_space():
+    locality = load("locality")
+    points = torch.tensor([[0.0, 0, 0], [0.5, 0, 0], [1.2, 0, 0], [2.5, 0, 0], [0.1, 0, 0]], dtype=torch.float64)
+    groups = locality.batches(points, 1.0)
+    assert sorted(i for group in groups for i in group) == list(range(len(points)))
+    for group in groups:
+        gaps = torch.cdist(points[group], points[group])
+        assert (gaps[~torch.eye(len(group), dtype=torch.bool)] >= 1.0).all()
+    assert groups[0] == [0, 2, 3]
