@@ -34,6 +34,10 @@ from . import time_grid
 from .operators import CovariantDerivative
 
 
+#: Samples × coordinates per block of the escape check: a few MB, cache-sized.
+_ESCAPE_BLOCK_ELEMENTS = 2**17
+
+
 class FlowlineEscapeWarning(UserWarning):
     """Some flowlines moved further than the field's speed allows: the flow blew up."""
 
@@ -239,22 +243,28 @@ def escaped_flowlines(mesh, v, points, times, *, factor=1.0):
     + factor · ℓ_p, ℓ_p the mean length of the edges at p: no path on the surface at speed
     ≤ max|v| gets that far. (The largest coordinate is at most the Euclidean distance, so a
     flagged flowline has certainly escaped; escapes grow exponentially, so the √3 between the
-    two norms loses none in practice, and the test runs as one elementwise pass per sample.)
+    two norms loses none in practice, and the test is elementwise: the samples are read once.)
 
     Parameters
     ----------
     v : (|F|, 3) tensor; points : (n, |V|, 3) tensor; times : (n,) tensor
     """
     speed = torch.linalg.vector_norm(v.detach(), dim=1).max()
-    start = mesh.vertices.detach().reshape(-1)
-    farthest = torch.full_like(start, -math.inf)
-    displacement = torch.empty_like(start)
-    for sample, time in zip(points.detach(), times.detach().abs()):
-        torch.sub(sample.reshape(-1), start, out=displacement).abs_().sub_(time * speed)
-        # maximum propagates NaN, so non-finite samples count as escaped.
-        torch.maximum(farthest, displacement, out=farthest)
+    start = mesh.vertices.detach()
+    allowance = (times.detach().abs() * speed).view(-1, 1, 1)
+    points = points.detach()
+    farthest = torch.empty_like(start)
+    # Blocks of vertices across all samples: each block's displacements stay in cache, so the
+    # samples are read from memory once (a pass per sample streams them through four times).
+    block = max(1, _ESCAPE_BLOCK_ELEMENTS // (3 * max(1, points.shape[0])))
+    for begin in range(0, start.shape[0], block):
+        rows = slice(begin, begin + block)
+        displacement = (points[:, rows] - start[rows]).abs_().sub_(allowance)
+        # amax propagates NaN, so non-finite samples count as escaped. (Over the samples only:
+        # a reduction over them and the size-3 coordinate axis together is several times slower.)
+        torch.amax(displacement, dim=0, out=farthest[rows])
     # Written as not-within so that NaN samples count as escaped too.
-    escaped = ~(farthest.view(-1, 3).amax(1) <= factor * mesh.local_edge_lengths)
+    escaped = ~(farthest.amax(1) <= factor * mesh.local_edge_lengths)
     count = int(escaped.sum())
     if count:
         first = torch.nonzero(escaped).flatten()[:5].tolist()
