@@ -47,3 +47,46 @@ def test_escape_check_is_silent_when_nothing_escapes():
         warnings.simplefilter("error")
         escaped = escaped_flowlines(mesh, v, mesh.vertices.expand(3, -1, -1), times)
     assert not bool(escaped.any())
+
+
+# ---------------------------------------------------------------------------- validation hands its geometry over
+def test_a_validated_mesh_keeps_the_geometry_its_validation_computed():
+    from torchflow import TriMesh
+
+    bumpy = bumpy_sphere(2)
+    validated = TriMesh(bumpy.vertices, bumpy.faces)
+    assert {"_face_cross", "face_areas", "face_normals"} <= set(validated.cache.names())
+    # An independent computation: corners by advanced indexing, the cross product written out.
+    corners = bumpy.vertices[bumpy.faces]
+    a, b = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    cross = torch.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                         a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], dim=1)
+    double_area = cross.norm(dim=1)
+    torch.testing.assert_close(validated.face_areas, double_area / 2, rtol=1e-14, atol=0)
+    torch.testing.assert_close(validated.face_normals, cross / double_area[:, None], rtol=1e-14, atol=1e-15)
+    unvalidated = TriMesh(bumpy.vertices, bumpy.faces, validate=False)
+    for name in ("_face_cross", "face_areas", "face_normals", "hat_gradients"):
+        assert torch.equal(getattr(validated, name), getattr(unvalidated, name)), name
+
+
+@pytest.mark.parametrize("case", ["float32", "requires_grad"])
+def test_geometry_is_not_handed_over_where_it_would_differ_from_the_meshs_own(case):
+    from torchflow import TriMesh
+
+    bumpy = bumpy_sphere(2)
+    vertices = bumpy.vertices.float() if case == "float32" else bumpy.vertices.clone().requires_grad_()
+    mesh = TriMesh(vertices, bumpy.faces)
+    assert "_face_cross" not in mesh.cache and mesh.face_normals.dtype == vertices.dtype
+    if case == "requires_grad":
+        mesh.face_areas.sum().backward()
+        assert vertices.grad is not None and bool(vertices.grad.abs().sum() > 0)
+
+
+def test_fold_overs_are_found_at_any_scale():
+    from torchflow.validation import MeshWarning, check_mesh
+
+    vertices = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, 0.9, 0.1]], dtype=torch.float64)
+    faces = torch.tensor([[0, 1, 2], [1, 0, 3]])
+    for scale in (1.0, 1e-7, 1e7):
+        with pytest.warns(MeshWarning, match=r"1 fold-over .* first faces 0 & 1 \(cos -0.99"):
+            check_mesh(vertices * scale, faces)

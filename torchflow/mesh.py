@@ -18,7 +18,7 @@ import torch
 from . import topology
 from ._gather import gather_rows
 from .mesh_cache import MeshCache, derived
-from .validation import MeshError, check_mesh, repair_mesh
+from .validation import MeshError, checked_mesh, repair_mesh
 
 _FLOAT_DTYPES = (torch.float32, torch.float64)
 
@@ -118,8 +118,15 @@ class TriMesh:
         #: Everything computed for this mesh and kept with it (:class:`~torchflow.mesh_cache.MeshCache`).
         self.cache = MeshCache()
         if validate:
-            # The edge table validation builds is the one the mesh keeps (see edge_topology).
-            self.cache.put("edge_topology", check_mesh(self.vertices, self.faces))
+            # The edge table validation builds is the one the mesh keeps (see edge_topology),
+            # and so is its float64 face geometry where it is the mesh's own (same positions,
+            # same formulas; not where autograd must reach the positions through it).
+            topo, geometry = checked_mesh(self.vertices, self.faces)
+            self.cache.put("edge_topology", topo)
+            if self.vertices.dtype == torch.float64 and not self.vertices.requires_grad:
+                self.cache.put("_face_cross", geometry.cross)
+                self.cache.put("face_areas", geometry.areas)
+                self.cache.put("face_normals", geometry.normals)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -254,7 +261,7 @@ class TriMesh:
         """(|F|, 3, 3): gradient ∇φ_a of each corner's hat function on each face, [f, a, coordinate]."""
         from .operators.gradient import hat_gradients
 
-        return hat_gradients(self.vertices, self.faces)
+        return hat_gradients(self.vertices, self.faces, face_cross=self._face_cross)
 
     @derived
     def face_centroids(self):

@@ -36,6 +36,8 @@ __all__ = [
     "MeshWarning",
     "ZERO_AREA_FACTOR",
     "check_mesh",
+    "checked_mesh",
+    "FaceGeometry",
     "repair_mesh",
     "RepairReport",
     "mesh_report",
@@ -137,19 +139,25 @@ def _face_cross(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     return torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=1)
 
 
-def _zero_area_mask(face_cross: torch.Tensor, repeated: torch.Tensor, bbox_diag: float) -> Tuple[torch.Tensor, float]:
-    """Faces without repeated indices whose area is <= ZERO_AREA_FACTOR * bbox_diag^2."""
+def _zero_area_mask(face_cross: torch.Tensor, repeated: torch.Tensor, bbox_diag: float) -> Tuple[torch.Tensor, float, torch.Tensor]:
+    """Faces without repeated indices whose area is <= ZERO_AREA_FACTOR * bbox_diag^2, the threshold, the areas."""
     threshold = ZERO_AREA_FACTOR * bbox_diag**2
     area = 0.5 * torch.linalg.vector_norm(face_cross, dim=1)
-    return (area <= threshold) & ~repeated, threshold
+    return (area <= threshold) & ~repeated, threshold, area
 
 
-def _fold_overs(face_cross: torch.Tensor, adjacency: torch.Tensor, fold_cos: float) -> Tuple[torch.Tensor, torch.Tensor]:
+def _unit_normals(face_cross: torch.Tensor, areas: torch.Tensor) -> torch.Tensor:
+    """(F, 3): face_cross / (2 * areas), the formula of ``TriMesh.face_normals`` (NaN on zero-area faces)."""
+    return face_cross / (2.0 * areas).unsqueeze(1)
+
+
+def _fold_overs(normals: torch.Tensor, adjacency: torch.Tensor, fold_cos: float) -> Tuple[torch.Tensor, torch.Tensor]:
     """Neighbouring face pairs (K, 2) whose unit normals have cosine < fold_cos, and those cosines."""
-    # Zero-area faces get a zero normal (cosine 0), so they never count as folds: they are
-    # reported as degenerate instead.
-    normals = gather_rows(torch.nn.functional.normalize(face_cross, dim=1), adjacency)
-    cosines = (normals[:, 0] * normals[:, 1]).sum(dim=1)
+    # Zero-area faces have NaN normals, and NaN < fold_cos is false: they never count as
+    # folds (they are reported as degenerate instead).
+    first, second = gather_rows(normals, adjacency).unbind(1)
+    # By columns: a sum over a size-3 last axis is several times slower on the CPU.
+    cosines = torch.addcmul(torch.addcmul(first[:, 0] * second[:, 0], first[:, 1], second[:, 1]), first[:, 2], second[:, 2])
     folded = cosines < fold_cos
     return adjacency[folded], cosines[folded]
 
@@ -244,6 +252,22 @@ def _fold_caution(pairs: torch.Tensor, cosines: torch.Tensor, fold_cos: float) -
     )
 
 
+@dataclass(frozen=True)
+class FaceGeometry:
+    """The float64 face geometry :func:`check_mesh` computed, for :class:`~torchflow.TriMesh` to keep.
+
+    Attributes
+    ----------
+    cross : (F, 3) float64, (x1 - x0) x (x2 - x0)
+    areas : (F,) float64, |cross| / 2
+    normals : (F, 3) float64, cross / |cross|
+    """
+
+    cross: torch.Tensor
+    areas: torch.Tensor
+    normals: torch.Tensor
+
+
 def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9) -> topology.EdgeTopology:
     """Raise on meshes the flow cannot be computed on; warn on ones where it may misbehave.
 
@@ -281,6 +305,19 @@ def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9)
     -----
     Unreferenced vertices are accepted silently: the flow leaves them fixed.
     """
+    return checked_mesh(vertices, faces, strict=strict, fold_cos=fold_cos, stacklevel=3)[0]
+
+
+def checked_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9, stacklevel: int = 2):
+    """:func:`check_mesh`, returning the float64 face geometry it computed as well.
+
+    Returns
+    -------
+    topology : EdgeTopology
+    geometry : FaceGeometry
+        Computed from ``vertices.detach().double()``: for float64 vertices that do not require
+        grad these are exactly the mesh's ``_face_cross``, ``face_areas`` and ``face_normals``.
+    """
     vertices, faces = _as_checked_tensors(vertices, faces)
     non_finite = _non_finite_vertices(vertices)
     repeated = _repeated_index_mask(faces)
@@ -306,7 +343,7 @@ def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9)
     bbox_diag = _bbox_diag(vertices, faces)
     range_problem = _dtype_range_problem(vertices.dtype, faces, face_cross, vertices, bbox_diag)
     _raise_if_any([range_problem] if range_problem else [])
-    zero_area, threshold = _zero_area_mask(face_cross, repeated, bbox_diag)
+    zero_area, threshold, areas = _zero_area_mask(face_cross, repeated, bbox_diag)
     topo = topology.edge_topology(faces)
     nonmanifold = topology.nonmanifold_edges(faces, topology=topo)
     inconsistent = topology.inconsistent_edges(faces, topology=topo)
@@ -324,7 +361,8 @@ def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9)
         )
     _raise_if_any([problem for problem in problems if problem])
 
-    pairs, cosines = _fold_overs(face_cross, topology.face_adjacency(faces, topology=topo), fold_cos)
+    normals = _unit_normals(face_cross, areas)
+    pairs, cosines = _fold_overs(normals, topology.face_adjacency(faces, topology=topo), fold_cos)
     cautions = [
         caution
         for caution in (
@@ -336,8 +374,8 @@ def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9)
     if strict:
         _raise_if_any(cautions)
     for caution in cautions:
-        warnings.warn(caution, MeshWarning, stacklevel=2)
-    return topo
+        warnings.warn(caution, MeshWarning, stacklevel=stacklevel)
+    return topo, FaceGeometry(face_cross, areas, normals)
 
 
 @dataclass
@@ -461,7 +499,7 @@ def repair_mesh(
     merged = (representative != vertex_ids).nonzero().flatten()
 
     repeated = _repeated_index_mask(faces)
-    zero_area, _ = _zero_area_mask(_face_cross(vertices, faces), repeated, _bbox_diag(vertices, faces))
+    zero_area, _, _ = _zero_area_mask(_face_cross(vertices, faces), repeated, _bbox_diag(vertices, faces))
     keep_face = ~(repeated | zero_area) if drop_degenerate else torch.ones_like(repeated)
     face_map = torch.full((n_faces,), -1, dtype=torch.long, device=faces.device)
     face_map[keep_face] = torch.arange(int(keep_face.sum()), device=faces.device)
@@ -596,7 +634,7 @@ def mesh_report(vertices, faces, *, fold_cos: float = -0.9) -> MeshReport:
     repeated = _repeated_index_mask(faces)
     face_cross = _face_cross(vertices, faces)
     bbox_diag = _bbox_diag(vertices, faces)
-    zero_area, _ = _zero_area_mask(face_cross, repeated, bbox_diag)
+    zero_area, _, areas = _zero_area_mask(face_cross, repeated, bbox_diag)
 
     proper = faces[~repeated]
     topo = topology.edge_topology(proper)
@@ -606,7 +644,7 @@ def mesh_report(vertices, faces, *, fold_cos: float = -0.9) -> MeshReport:
     n_nonmanifold_edges = len(topology.nonmanifold_edges(proper, topology=topo))
     n_nonmanifold_vertices = len(topology.nonmanifold_vertices(proper, n_vertices, topology=topo))
     n_inconsistent = len(topology.inconsistent_edges(proper, topology=topo))
-    folds, _ = _fold_overs(face_cross[~repeated], topology.face_adjacency(proper, topology=topo), fold_cos)
+    folds, _ = _fold_overs(_unit_normals(face_cross, areas)[~repeated], topology.face_adjacency(proper, topology=topo), fold_cos)
 
     genus = None
     if not (n_nonmanifold_edges or n_nonmanifold_vertices or n_inconsistent or bool(repeated.any())):

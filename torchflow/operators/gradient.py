@@ -16,10 +16,12 @@ from .._gather import gather_rows
 from ..sparse import face_corner_csr
 
 
-def _rotated_edges_and_double_areas(vertices, faces):
+def _rotated_edges_and_double_areas(vertices, faces, face_cross=None):
     corners = gather_rows(vertices, faces)
-    opposite = corners.roll(1, dims=1) - corners.roll(-1, dims=1)  # x_{a+2} − x_{a+1}
-    cross = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    x0, x1, x2 = corners.unbind(1)
+    # x_{a+2} − x_{a+1}; one stack instead of two rolls (each a copy of all corners).
+    opposite = torch.stack([x2 - x1, x0 - x2, x1 - x0], dim=1)
+    cross = torch.linalg.cross(x1 - x0, x2 - x0) if face_cross is None else face_cross
     double_area = torch.linalg.vector_norm(cross, dim=1, keepdim=True)
     normals = cross / double_area
     return torch.linalg.cross(normals.unsqueeze(1).expand_as(opposite), opposite, dim=2), double_area
@@ -33,12 +35,19 @@ def rotated_edges(vertices, faces):
     return _rotated_edges_and_double_areas(vertices, faces)[0]
 
 
-def hat_gradients(vertices, faces):
+def hat_gradients(vertices, faces, *, face_cross=None):
     """(|F|, 3, 3): ∇φ_a on face f, indexed [f, a, coordinate].
 
     Differentiable with respect to ``vertices``.
+
+    Parameters
+    ----------
+    vertices : (|V|, 3) tensor
+    faces : (|F|, 3) long tensor
+    face_cross : (|F|, 3) tensor, optional
+        (x1 − x0) × (x2 − x0) of each face where it is known already (``TriMesh._face_cross``).
     """
-    rotated, double_area = _rotated_edges_and_double_areas(vertices, faces)
+    rotated, double_area = _rotated_edges_and_double_areas(vertices, faces, face_cross)
     return rotated / double_area.unsqueeze(2)
 
 
