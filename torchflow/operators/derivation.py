@@ -110,43 +110,46 @@ def _one_ring_pattern(mesh):
     lower, upper = topo.edges[:, 0], topo.edges[:, 1]
     n_upper = torch.bincount(lower, minlength=n)
     n_lower = torch.bincount(upper, minlength=n)
-    has_diagonal = (torch.bincount(faces.reshape(-1), minlength=n) > 0).long()
+    # A face's three vertices are distinct, so a vertex is referenced exactly when it has an edge.
+    has_diagonal = ((n_upper + n_lower) > 0).long()
     row_counts = n_lower + has_diagonal + n_upper
     crow = torch.cat([row_counts.new_zeros(1), torch.cumsum(row_counts, 0)])
+    nnz = int(crow[-1])
+    # 32-bit indices halve the pattern (slots has 9|F| entries) and are what the CSR products
+    # run on anyway (expm's Operator would otherwise keep a 32-bit copy of its own).
+    index_dtype = torch.int32 if nnz < 2**31 else torch.long
     row_start = crow[:-1]
     edge_id = torch.arange(topo.n_edges, device=device)
     # Edges are sorted by (lower, upper): row `lower`'s upper neighbours come in column order.
     upper_slot = (gather_rows(row_start + n_lower + has_diagonal, lower) + edge_id
                   - gather_rows(torch.cumsum(n_upper, 0) - n_upper, lower))
     # A stable sort by `upper` orders the edges by (upper, lower): row `upper`'s lower neighbours.
-    by_upper = torch.sort(upper, stable=True).indices
-    rank = edge_id - gather_rows(torch.cumsum(n_lower, 0) - n_lower, gather_rows(upper, by_upper))
-    lower_slot = torch.empty_like(edge_id).index_copy_(0, by_upper, gather_rows(row_start, gather_rows(upper, by_upper)) + rank)
+    # (On 32-bit keys where they fit: half the bytes to move, about twice as fast on the CPU.)
+    by_upper = torch.sort(upper.to(index_dtype), stable=True).indices
+    upper_sorted = gather_rows(upper, by_upper)
+    rank = edge_id - gather_rows(torch.cumsum(n_lower, 0) - n_lower, upper_sorted)
+    lower_slot = torch.empty_like(edge_id).index_copy_(0, by_upper, gather_rows(row_start, upper_sorted) + rank)
     diagonal_slot = row_start + n_lower
 
-    col = torch.empty(int(crow[-1]), dtype=torch.long, device=device)
-    col.index_copy_(0, upper_slot, upper).index_copy_(0, lower_slot, lower)
+    col = torch.empty(nnz, dtype=index_dtype, device=device)
+    col.index_copy_(0, upper_slot, upper.to(index_dtype)).index_copy_(0, lower_slot, lower.to(index_dtype))
     referenced = has_diagonal.nonzero().flatten()
-    col.index_copy_(0, gather_rows(diagonal_slot, referenced), referenced)
+    col.index_copy_(0, gather_rows(diagonal_slot, referenced), referenced.to(index_dtype))
 
     # Half-edge a -> a+1 of face f lies on edge face_edges[f, a], forward when faces[f, a] is the lower end.
-    up, down = gather_rows(upper_slot, topo.face_edges), gather_rows(lower_slot, topo.face_edges)
-    along = torch.where(topo.halfedge_forward, up, down)      # slot of (faces[f, a], faces[f, a+1])
-    against = torch.where(topo.halfedge_forward, down, up)    # slot of (faces[f, a+1], faces[f, a])
-    diagonal = gather_rows(diagonal_slot, faces)
+    up = gather_rows(upper_slot.to(index_dtype), topo.face_edges)
+    down = gather_rows(lower_slot.to(index_dtype), topo.face_edges)
+    diagonal = gather_rows(diagonal_slot.to(index_dtype), faces)
     # Pair (a, b) at 3a + b: (a, a) diagonal, (a, a+1) along half-edge a, (a+1, a) against it.
-    slots = torch.stack(
-        [
-            diagonal[:, 0], along[:, 0], against[:, 2],
-            against[:, 0], diagonal[:, 1], along[:, 1],
-            along[:, 2], against[:, 1], diagonal[:, 2],
-        ],
-        dim=1,
-    )
-    # 32-bit indices halve the pattern (slots has 9|F| entries) and are what the CSR products
-    # run on anyway (expm's Operator would otherwise keep a 32-bit copy of its own).
-    index_dtype = torch.int32 if crow[-1] < 2**31 else torch.long
-    return crow.to(index_dtype), col.to(index_dtype), slots.reshape(-1).to(index_dtype)
+    # Written column by column into the (|F|, 9) table: a stack of the nine columns, then a
+    # conversion to 32 bits, would copy all 9|F| entries twice more.
+    slots = torch.empty((faces.shape[0], 9), dtype=index_dtype, device=device)
+    slots[:, 0::4] = diagonal
+    forward = topo.halfedge_forward
+    for a, (along, against) in enumerate(((1, 3), (5, 7), (6, 2))):
+        torch.where(forward[:, a], up[:, a], down[:, a], out=slots[:, along])
+        torch.where(forward[:, a], down[:, a], up[:, a], out=slots[:, against])
+    return crow.to(index_dtype), col, slots.reshape(-1)
 
 
 def covariant_derivative(mesh, v, *, strict=False):
