@@ -117,32 +117,39 @@ def edge_topology(faces) -> EdgeTopology:
             "remove them with torchflow.validation.repair_mesh before building the topology"
         )
     tails = faces.reshape(-1)
-    heads = faces[:, [1, 2, 0]].reshape(-1)
+    # faces[:, [1, 2, 0]] without advanced indexing (several times slower on the CPU).
+    heads = torch.empty_like(faces)
+    heads[:, :2] = faces[:, 1:]
+    heads[:, 2] = faces[:, 0]
+    heads = heads.reshape(-1)
     lower = torch.minimum(tails, heads)
     upper = torch.maximum(tails, heads)
     # One integer key per undirected edge: a single stable sort groups the half-edges by edge
     # (ascending ids within an edge), and the edge table, counts and inverse follow from it.
     stride = int(faces.max()) + 1 if faces.numel() else 1
-    keys, halfedges_by_edge = torch.sort(lower * stride + upper, stable=True)
+    keys, halfedges_by_edge = torch.sort(torch.add(upper, lower, alpha=stride), stable=True)
+    del lower, upper
     is_first = torch.ones_like(keys, dtype=torch.bool)
-    is_first[1:] = keys[1:] != keys[:-1]
+    torch.ne(keys[1:], keys[:-1], out=is_first[1:])
     edge_start = is_first.nonzero().flatten()
-    edge_of_sorted = torch.cumsum(is_first, 0) - 1
+    edge_of_sorted = torch.cumsum(is_first, 0).sub_(1)
     edge_keys = keys.index_select(0, edge_start)
-    counts = torch.diff(edge_start, append=edge_start.new_tensor([keys.numel()]))
+    del keys
+    counts = torch.diff(edge_start, append=edge_start.new_tensor([is_first.numel()]))
     # The two half-edges of a two-face edge are neighbours in the sorted order.
     twin_sorted = torch.where(is_first, halfedges_by_edge.roll(-1), halfedges_by_edge.roll(1))
-    twin_sorted = torch.where(counts.index_select(0, edge_of_sorted) == 2, twin_sorted, -1)
-    scattered = torch.empty((2, keys.numel()), dtype=torch.long, device=faces.device)
-    scattered.index_copy_(1, halfedges_by_edge, torch.stack([edge_of_sorted, twin_sorted]))
+    twin_sorted.masked_fill_(counts.index_select(0, edge_of_sorted) != 2, -1)
+    face_edges = torch.empty_like(edge_of_sorted).index_copy_(0, halfedges_by_edge, edge_of_sorted)
+    twin = torch.empty_like(twin_sorted).index_copy_(0, halfedges_by_edge, twin_sorted)
+    lower_end = edge_keys // stride
     return EdgeTopology(
-        edges=torch.stack([edge_keys // stride, edge_keys % stride], dim=1),
-        face_edges=scattered[0].reshape(-1, 3),
+        edges=torch.stack([lower_end, edge_keys - lower_end * stride], dim=1),
+        face_edges=face_edges.reshape(-1, 3),
         edge_face_count=counts,
         halfedge_forward=(tails < heads).reshape(-1, 3),
         halfedges_by_edge=halfedges_by_edge,
         edge_start=edge_start,
-        halfedge_twin=scattered[1].reshape(-1, 3),
+        halfedge_twin=twin.reshape(-1, 3),
     )
 
 
