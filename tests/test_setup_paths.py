@@ -90,3 +90,45 @@ def test_fold_overs_are_found_at_any_scale():
     for scale in (1.0, 1e-7, 1e7):
         with pytest.warns(MeshWarning, match=r"1 fold-over .* first faces 0 & 1 \(cos -0.99"):
             check_mesh(vertices * scale, faces)
+
+
+# ---------------------------------------------------------------------------- topology
+def pinched_open_mesh():
+    """Two icospheres glued at two vertices (pinches), seven faces of the second dropped (holes,
+    so open fans), and the second's last vertex left unreferenced."""
+    from torchflow import meshes
+
+    sphere = meshes.icosphere(2)
+    n = sphere.n_vertices
+    second = sphere.faces + n - 1  # its vertex 0 is the first sphere's vertex n - 1
+    second = torch.where(second == 2 * n - 2, torch.zeros_like(second), second)  # its last is vertex 0
+    faces = torch.cat([sphere.faces, second[7:]])
+    return faces, 2 * n - 1
+
+
+def test_rotation_fan_count_matches_the_corner_graph_components():
+    from torchflow import topology
+
+    faces, n_vertices = pinched_open_mesh()
+    topo = topology.edge_topology(faces)
+    assert len(topology.nonmanifold_edges(faces, topology=topo)) == 0
+    assert len(topology.inconsistent_edges(faces, topology=topo)) == 0
+    fast = topology._rotation_fan_count(faces, n_vertices, topo)
+    graph = topology._corner_graph_fan_count(faces, n_vertices, topo)  # scipy connected components
+    assert torch.equal(fast, graph) and int(fast.max()) == 2 and int((fast == 0).sum()) >= 1
+
+
+def test_inconsistent_edges_are_the_two_face_edges_traversed_one_way():
+    from torchflow import topology
+
+    faces, _ = pinched_open_mesh()
+    flipped = faces.clone()
+    flipped[[3, 50]] = flipped[[3, 50]].flip(1)
+    topo = topology.edge_topology(flipped)
+    forward = topo.halfedge_forward.reshape(-1).long()
+    # Independent: count the forward half-edges of each edge with a Python loop over the half-edges.
+    per_edge = [0] * topo.n_edges
+    for halfedge, edge in enumerate(topo.face_edges.reshape(-1).tolist()):
+        per_edge[edge] += int(forward[halfedge])
+    expected = [e for e in range(topo.n_edges) if int(topo.edge_face_count[e]) == 2 and per_edge[e] != 1]
+    assert topology.inconsistent_edges(flipped, topology=topo).tolist() == expected and len(expected) == 6

@@ -426,27 +426,47 @@ def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology
     counted on the faces around them by :func:`_corner_graph_fan_count`.
     """
     twin = topo.halfedge_twin.reshape(-1)
-    corner = torch.arange(twin.numel(), device=faces.device)
+    n_corners = twin.numel()
+    corner = torch.arange(n_corners, device=faces.device)
     has_twin = twin >= 0
-    successor = torch.where(has_twin, twin - twin % 3 + (twin % 3 + 1) % 3, -1)
+    # A sentinel corner `stop`, its own successor, where a walk stays once it is over: the walks
+    # move in place, and the arrays are compacted only when half of them have ended (masking
+    # them at every step costs more than the steps themselves).
+    stop = n_corners
+    successor = torch.full((n_corners + 1,), stop, dtype=torch.long, device=faces.device)
+    # The corner after the twin in its face: the next one, or two back from a face's last corner.
+    successor[:-1] = torch.where(has_twin, torch.where(twin % 3 == 2, twin - 2, twin + 1), stop)
     # Corner a's incoming half-edge is (a + 2) % 3 of its face: no twin there begins an open fan.
-    begins = ~has_twin.view(-1, 3).roll(1, dims=1).reshape(-1)
+    ends = has_twin.view(-1, 3)
+    begins = torch.empty_like(ends)
+    torch.logical_not(ends[:, 2], out=begins[:, 0])
+    torch.logical_not(ends[:, :2], out=begins[:, 1:])
     vertex = faces.reshape(-1)
     valence = torch.bincount(vertex, minlength=n_vertices)
-    preference = torch.where(begins, corner, corner + corner.numel())
-    start = torch.full((n_vertices,), 2 * corner.numel(), device=faces.device).scatter_reduce(
+    preference = torch.where(begins.reshape(-1), corner, corner + n_corners)
+    start = torch.full((n_vertices,), 2 * n_corners, device=faces.device).scatter_reduce(
         0, vertex, preference, reduce="amin"
     )
     walking = (valence > 0).nonzero().flatten()
-    first = start.index_select(0, walking) % corner.numel()
-    length = torch.ones_like(walking)
+    first = start.index_select(0, walking)
+    first = torch.where(first >= n_corners, first - n_corners, first)
     current = successor.index_select(0, first)
+    length = torch.ones_like(walking)
     covered = torch.zeros_like(valence)
-    while walking.numel():
-        moving = (current >= 0) & (current != first)
-        covered.index_copy_(0, walking[~moving], length[~moving])
-        walking, first, length = walking[moving], first[moving], length[moving] + 1
-        current = successor.index_select(0, current[moving])
+    while True:
+        # A closed fan's walk is over when it is back at its first corner, an open one at its end.
+        current.masked_fill_(current == first, stop)
+        moving = current != stop
+        count = int(moving.sum())
+        if count == 0:
+            covered.index_copy_(0, walking, length)
+            break
+        if count <= walking.numel() // 2:
+            covered.index_copy_(0, walking[~moving], length[~moving])
+            walking, first, length, current = walking[moving], first[moving], length[moving] + 1, current[moving]
+        else:
+            length += moving
+        current = successor.index_select(0, current)
     fans = (valence > 0).long()
     pinched = ((covered != valence) & (valence > 0)).nonzero().flatten()
     if pinched.numel():
@@ -499,7 +519,10 @@ def inconsistent_edges(faces, *, topology: Optional[EdgeTopology] = None) -> tor
     make three faces pairwise consistent.
     """
     topo = _topology(faces, topology)
-    forward_count = torch.zeros_like(topo.edge_face_count).scatter_add_(
-        0, topo.face_edges.reshape(-1), topo.halfedge_forward.reshape(-1).long()
-    )
-    return ((topo.edge_face_count == 2) & (forward_count != 1)).nonzero().flatten()
+    two_faces = (topo.edge_face_count == 2).nonzero().flatten()
+    starts = topo.edge_start.index_select(0, two_faces)
+    forward = topo.halfedge_forward.reshape(-1)
+    # The two half-edges of such an edge sit next to each other in halfedges_by_edge.
+    first = forward.index_select(0, topo.halfedges_by_edge.index_select(0, starts))
+    second = forward.index_select(0, topo.halfedges_by_edge.index_select(0, starts + 1))
+    return two_faces[first == second]

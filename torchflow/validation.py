@@ -366,7 +366,9 @@ def checked_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.
     cautions = [
         caution
         for caution in (
-            _pinch_caution(topology.vertex_fan_count(faces, vertices.shape[0], topology=topo)),
+            # Every edge has at most two faces, consistently oriented (checked above): the
+            # rotation's orbits are the fans, with no second pass over the orientation.
+            _pinch_caution(topology._rotation_fan_count(faces, vertices.shape[0], topo)),
             _fold_caution(pairs, cosines, fold_cos),
         )
         if caution
