@@ -132,3 +132,16 @@ def test_inconsistent_edges_are_the_two_face_edges_traversed_one_way():
         per_edge[edge] += int(forward[halfedge])
     expected = [e for e in range(topo.n_edges) if int(topo.edge_face_count[e]) == 2 and per_edge[e] != 1]
     assert topology.inconsistent_edges(flipped, topology=topo).tolist() == expected and len(expected) == 6
+
+
+# ---------------------------------------------------------------------------- geometry
+def test_hat_gradients_are_the_rotated_opposite_edges_over_twice_the_area():
+    from torchflow.operators.grad import hat_gradients, rotated_edges
+
+    mesh = bumpy_sphere(2)
+    gradients = hat_gradients(mesh.vertices, mesh.faces)
+    expected = rotated_edges(mesh.vertices, mesh.faces) / (2 * mesh.face_areas).view(-1, 1, 1)
+    torch.testing.assert_close(gradients, expected, rtol=0, atol=1e-13 * float(expected.abs().max()))
+    assert torch.equal(gradients[:, 0], -(gradients[:, 1] + gradients[:, 2]))  # the hat functions sum to 1
+    # and the mesh's copy, from the cross product validation computed, is the same
+    torch.testing.assert_close(mesh.hat_gradients, gradients, rtol=0, atol=0)

@@ -16,39 +16,40 @@ from .._gather import gather_rows
 from ..sparse import face_corner_csr
 
 
-def _rotated_edges_and_double_areas(vertices, faces, face_cross=None):
-    corners = gather_rows(vertices, faces)
-    x0, x1, x2 = corners.unbind(1)
-    # x_{a+2} − x_{a+1}; one stack instead of two rolls (each a copy of all corners).
-    opposite = torch.stack([x2 - x1, x0 - x2, x1 - x0], dim=1)
-    cross = torch.linalg.cross(x1 - x0, x2 - x0) if face_cross is None else face_cross
-    double_area = torch.linalg.vector_norm(cross, dim=1, keepdim=True)
-    normals = cross / double_area
-    return torch.linalg.cross(normals.unsqueeze(1).expand_as(opposite), opposite, dim=2), double_area
-
-
 def rotated_edges(vertices, faces):
     """(|F|, 3, 3): N_f × e_a for each face f and corner a (e_a the edge opposite a).
 
     Its length is |e_a|; it points into the triangle, towards corner a.
     """
-    return _rotated_edges_and_double_areas(vertices, faces)[0]
+    corners = gather_rows(vertices, faces)
+    x0, x1, x2 = corners.unbind(1)
+    opposite = torch.stack([x2 - x1, x0 - x2, x1 - x0], dim=1)  # x_{a+2} − x_{a+1}
+    cross = torch.linalg.cross(x1 - x0, x2 - x0)
+    normals = cross / torch.linalg.vector_norm(cross, dim=1, keepdim=True)
+    return torch.linalg.cross(normals.unsqueeze(1).expand_as(opposite), opposite, dim=2)
 
 
 def hat_gradients(vertices, faces, *, face_cross=None):
     """(|F|, 3, 3): ∇φ_a on face f, indexed [f, a, coordinate].
 
-    Differentiable with respect to ``vertices``.
+    Differentiable with respect to ``vertices``. Written as ∇φ_a = w × e_a with
+    w = c / |c|² (c = (x1 − x0) × (x2 − x0) = 2 A_f N_f), for corners 1 and 2, and
+    ∇φ_0 = −∇φ_1 − ∇φ_2 (the hat functions sum to 1): two (|F|, 3) cross products
+    instead of one over all three corners, and the gradients sum to exactly zero.
 
     Parameters
     ----------
     vertices : (|V|, 3) tensor
     faces : (|F|, 3) long tensor
     face_cross : (|F|, 3) tensor, optional
-        (x1 − x0) × (x2 − x0) of each face where it is known already (``TriMesh._face_cross``).
+        c for each face where it is known already (``TriMesh._face_cross``).
     """
-    rotated, double_area = _rotated_edges_and_double_areas(vertices, faces, face_cross)
-    return rotated / double_area.unsqueeze(2)
+    x0, x1, x2 = gather_rows(vertices, faces).unbind(1)
+    e1, e2 = x0 - x2, x1 - x0
+    cross = torch.linalg.cross(e2, -e1) if face_cross is None else face_cross
+    w = cross / torch.linalg.vector_norm(cross, dim=1, keepdim=True).square()
+    g1, g2 = torch.linalg.cross(w, e1), torch.linalg.cross(w, e2)
+    return torch.stack([-(g1 + g2), g1, g2], dim=1)
 
 
 def grad(mesh):
