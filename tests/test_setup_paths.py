@@ -145,3 +145,13 @@ def test_hat_gradients_are_the_rotated_opposite_edges_over_twice_the_area():
     assert torch.equal(gradients[:, 0], -(gradients[:, 1] + gradients[:, 2]))  # the hat functions sum to 1
     # and the mesh's copy, from the cross product validation computed, is the same
     torch.testing.assert_close(mesh.hat_gradients, gradients, rtol=0, atol=0)
+
+
+def test_row_dot_products_by_columns_are_the_plain_ones():
+    from torchflow._gather import dot_rows
+
+    generator = torch.Generator().manual_seed(3)
+    a, b = torch.randn(2, 1000, 3, generator=generator, dtype=torch.float64).requires_grad_().unbind(0)
+    torch.testing.assert_close(dot_rows(a, b), (a * b).sum(1), rtol=1e-15, atol=1e-15)
+    (grad_a,) = torch.autograd.grad(dot_rows(a, b).sum(), a)
+    assert torch.equal(grad_a, b.detach())

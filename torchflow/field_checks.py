@@ -6,6 +6,8 @@ import warnings
 
 import torch
 
+from ._gather import dot_rows
+
 # Relative size of a face's normal component |⟨v_f, N_f⟩| / |v_f| above which a field
 # counts as not tangent: far above rounding, far below any intended normal part.
 _TANGENT_TOLERANCE = {torch.float64: 1e-8, torch.float32: 1e-4}
@@ -36,7 +38,7 @@ def check_face_field(mesh, v, *, name="v", finite=True):
 
 def tangent_defect(mesh, v):
     """(|F|,): |⟨v_f, N_f⟩| / |v_f| (0 where v_f = 0)."""
-    normal = (v * mesh.face_normals).sum(1).abs()
+    normal = dot_rows(v, mesh.face_normals).abs()
     return normal / torch.linalg.vector_norm(v, dim=1).clamp_min(torch.finfo(v.dtype).tiny)
 
 

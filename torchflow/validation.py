@@ -29,7 +29,7 @@ from typing import List, Optional, Tuple
 import torch
 
 from . import topology
-from ._gather import gather_rows
+from ._gather import dot_rows, gather_rows
 
 __all__ = [
     "MeshError",
@@ -155,9 +155,7 @@ def _fold_overs(normals: torch.Tensor, adjacency: torch.Tensor, fold_cos: float)
     """Neighbouring face pairs (K, 2) whose unit normals have cosine < fold_cos, and those cosines."""
     # Zero-area faces have NaN normals, and NaN < fold_cos is false: they never count as
     # folds (they are reported as degenerate instead).
-    first, second = gather_rows(normals, adjacency).unbind(1)
-    # By columns: a sum over a size-3 last axis is several times slower on the CPU.
-    cosines = torch.addcmul(torch.addcmul(first[:, 0] * second[:, 0], first[:, 1], second[:, 1]), first[:, 2], second[:, 2])
+    cosines = dot_rows(*gather_rows(normals, adjacency).unbind(1))
     folded = cosines < fold_cos
     return adjacency[folded], cosines[folded]
 
