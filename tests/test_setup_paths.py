@@ -155,3 +155,59 @@ def test_row_dot_products_by_columns_are_the_plain_ones():
     torch.testing.assert_close(dot_rows(a, b), (a * b).sum(1), rtol=1e-15, atol=1e-15)
     (grad_a,) = torch.autograd.grad(dot_rows(a, b).sum(), a)
     assert torch.equal(grad_a, b.detach())
+
+
+# ---------------------------------------------------------------------------- mesh files
+def shared_meshes():
+    from helpers import SHARED_MESHES
+
+    found = sorted(SHARED_MESHES.glob("*.obj")) + sorted(SHARED_MESHES.glob("*.off"))
+    if not found:
+        pytest.skip("the shared meshes are not next to this checkout")
+    return found
+
+
+def test_plain_files_are_read_vectorised_exactly_as_line_by_line_and_as_trimesh_reads_them():
+    import numpy as np
+    import trimesh
+
+    import torchflow.mesh as mesh_module
+
+    for path in shared_meshes():
+        plain = (mesh_module._read_obj_plain if path.suffix == ".obj" else mesh_module._read_off_plain)(path)
+        lines = (mesh_module._read_obj_lines if path.suffix == ".obj" else mesh_module._read_off_lines)(path)
+        assert plain is not None, path.name  # the shared meshes are all in the plain layout
+        assert np.array_equal(plain[0], lines[0]) and np.array_equal(plain[1], lines[1]), path.name
+        other = trimesh.load(str(path), process=False, force="mesh")
+        if len(other.vertices) == len(plain[0]):  # trimesh drops unreferenced vertices (bunny_scan)
+            np.testing.assert_allclose(plain[0], np.asarray(other.vertices), rtol=0, atol=1e-12)
+            assert np.array_equal(plain[1], np.asarray(other.faces)), path.name
+
+
+@pytest.mark.parametrize(
+    "name, content",
+    [
+        ("quad.obj", "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n"),
+        ("relative.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\n"),
+        ("textured.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/1 3/1\n"),
+        ("indented.obj", "v 0 0 0\n  v 1 0 0\nv 0 1 0\nf 1 2 3\n"),
+        ("comment.off", "OFF\n# a comment\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"),
+        ("blank.off", "OFF\n\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"),
+        ("colour.off", "COFF\n3 1 0\n0 0 0 1 1 1\n1 0 0 1 1 1\n0 1 0 1 1 1\n3 0 1 2\n"),
+        ("quad.off", "OFF\n4 1 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n"),
+        ("oneline.off", "OFF 3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"),
+        ("crlf.off", "OFF\r\n3 1 0\r\n0 0 0\r\n1 0 0\r\n0 1 0\r\n3 0 1 2\r\n"),
+    ],
+)
+def test_every_file_reads_as_line_by_line_whichever_reader_takes_it(tmp_path, name, content):
+    import numpy as np
+
+    import torchflow.mesh as mesh_module
+
+    path = tmp_path / name
+    path.write_bytes(content.encode())
+    read = mesh_module._read_obj if path.suffix == ".obj" else mesh_module._read_off
+    lines = mesh_module._read_obj_lines if path.suffix == ".obj" else mesh_module._read_off_lines
+    (vertices, faces), (expected_vertices, expected_faces) = read(path), lines(path)
+    assert np.array_equal(vertices, expected_vertices) and np.array_equal(faces, expected_faces)
+    assert faces.dtype == np.int64 and vertices.dtype == np.float64

@@ -9,7 +9,9 @@ return new meshes.
 """
 from __future__ import annotations
 
+import io
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -382,7 +384,39 @@ class TriMesh:
         return (2 * self.n_components - self.euler_characteristic - len(self.boundary_loops)) // 2
 
 
+#: Lines of the plain OBJ layout that :func:`_read_obj_plain` reads in one pass over the bytes.
+_OBJ_VERTEX = re.compile(rb"^v[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)", re.M)
+_OBJ_TRIANGLE = re.compile(rb"^f[ \t]+(\d+)(?:/\S*)?[ \t]+(\d+)(?:/\S*)?[ \t]+(\d+)(?:/\S*)?[ \t\r]*$", re.M)
+_OBJ_ANY_VERTEX = re.compile(rb"^\s*v\s", re.M)
+_OBJ_ANY_FACE = re.compile(rb"^\s*f\s", re.M)
+
+
 def _read_obj(path):
+    """(vertices, faces) of an OBJ file: the plain layout vectorised, anything else line by line."""
+    plain = _read_obj_plain(path)
+    return plain if plain is not None else _read_obj_lines(path)
+
+
+def _read_obj_plain(path):
+    """Files whose every ``v`` line starts with three numbers and every ``f`` line is a triangle of
+    positive indices in range; None for any other file, which the line reader then reads (and
+    names its problems, with their lines)."""
+    data = path.read_bytes()
+    vertex_rows = _OBJ_VERTEX.findall(data)
+    face_rows = _OBJ_TRIANGLE.findall(data)
+    if len(vertex_rows) != len(_OBJ_ANY_VERTEX.findall(data)) or len(face_rows) != len(_OBJ_ANY_FACE.findall(data)):
+        return None
+    try:
+        vertices = np.array(vertex_rows, dtype="S").astype(np.float64).reshape(-1, 3)
+        faces = np.array(face_rows, dtype="S").astype(np.int64).reshape(-1, 3) - 1
+    except ValueError:
+        return None
+    if len(faces) and not (faces.min() >= 0 and faces.max() < len(vertices)):
+        return None
+    return vertices, faces
+
+
+def _read_obj_lines(path):
     vertices, faces, written, face_lines = [], [], [], []
     with open(path, encoding="utf-8", errors="replace") as handle:
         for line_number, line in enumerate(handle, 1):
@@ -409,6 +443,47 @@ def _read_obj(path):
 
 
 def _read_off(path):
+    """(vertices, faces) of an OFF file: the plain layout vectorised, anything else line by line."""
+    plain = _read_off_plain(path)
+    return plain if plain is not None else _read_off_lines(path)
+
+
+def _read_off_plain(path):
+    """Files in the plain layout: an ``OFF`` header with the counts, no comments or blank lines,
+    ``x y z`` per vertex line, ``3 a b c`` per face line, indices in range. None for any other
+    file, which the line reader then reads (and names its problems, with their lines)."""
+    data = path.read_bytes()
+    # skiprows counts blank lines, which the line reader drops: files with any go to it.
+    if b"#" in data or re.match(rb"[ \t\r]*\n", data) or re.search(rb"\n[ \t\r]*\n", data):
+        return None
+    header = data.split(b"\n", 2)
+    first = header[0].split()
+    if not first or first[0] != b"OFF":
+        return None
+    counts, skipped = (first[1:], 1) if len(first) > 1 else (header[1].split() if len(header) > 1 else [], 2)
+    try:
+        n_vertices, n_faces = int(counts[0]), int(counts[1])
+    except (IndexError, ValueError):
+        return None
+    # Without blank lines every line is a row: a short file goes to the line reader (which says so).
+    if data.count(b"\n") + (not data.endswith(b"\n")) < skipped + n_vertices + n_faces:
+        return None
+    try:
+        body = io.BytesIO(data)
+        vertices = np.loadtxt(body, dtype=np.float64, skiprows=skipped, max_rows=n_vertices, ndmin=2)
+        body.seek(0)
+        faces = np.loadtxt(body, dtype=np.int64, skiprows=skipped + n_vertices, max_rows=n_faces, ndmin=2)
+    except (IndexError, ValueError):
+        return None
+    if vertices.shape != (n_vertices, 3) or faces.shape != (n_faces, 4) or n_faces == 0 or not (faces[:, 0] == 3).all():
+        return None
+    faces = np.ascontiguousarray(faces[:, 1:])
+    if not (faces.min() >= 0 and faces.max() < n_vertices):
+        return None
+    return vertices, faces
+
+
+def _read_off_lines(path):
     with open(path, encoding="utf-8", errors="replace") as handle:
         rows = [(number, line.split("#")[0].split()) for number, line in enumerate(handle, 1)]
     rows = [(number, tokens) for number, tokens in rows if tokens]
