@@ -13,6 +13,7 @@ of a subsample of the flowlines) and saving (``Flowlines.save`` to .npz). scipy'
 
     python benchmarks/bench_scale.py                                   # all sizes, 3 repeats
     python benchmarks/bench_scale.py --sizes 10242 40962 --repeats 1   # quick
+    python benchmarks/bench_scale.py --threads 1 --clock cpu           # on a machine others load too
 """
 import argparse
 import json
@@ -41,9 +42,18 @@ def _peak_gb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
-def run_child(n_vertices, scipy_max, render, save):
-    """One process, one size: every stage's wall time and the peak RSS after it (a JSON line)."""
+def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall"):
+    """One process, one size: every stage's time and the peak RSS after it (a JSON line).
+
+    ``clock="cpu"`` times the process's CPU time instead of the wall clock: on a shared,
+    overloaded machine (more runnable threads than cores) the wall clock mostly measures the
+    waits for a core, the CPU time of a one-thread run the work done.
+    """
     import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    now = time.process_time if clock == "cpu" else time.perf_counter
 
     from torchflow import CovariantDerivative, TriMesh, fields, flowlines, meshes
     from torchflow.expm import expm_multiply
@@ -55,9 +65,9 @@ def run_child(n_vertices, scipy_max, render, save):
     seconds, peak = {}, {}
 
     def stage(name, function):
-        start = time.perf_counter()
+        start = now()
         value = function()
-        seconds[name] = time.perf_counter() - start
+        seconds[name] = now() - start
         peak[name] = _peak_gb()
         return value
 
@@ -78,9 +88,9 @@ def run_child(n_vertices, scipy_max, render, save):
     again, lines = [], None
     for _ in range(3):
         lines = None  # one set of samples alive at a time, as in a user's loop
-        start = time.perf_counter()
+        start = now()
         lines = flowlines(mesh, other, t, 30)
-        again.append(time.perf_counter() - start)
+        again.append(now() - start)
     seconds[LATER[0]] = statistics.median(again)
     peak[LATER[0]] = _peak_gb()
     with tempfile.TemporaryDirectory() as folder:
@@ -98,9 +108,9 @@ def run_child(n_vertices, scipy_max, render, save):
         matrix = scipy.sparse.csr_matrix(
             (D.values().numpy(), D.col_indices().numpy(), D.crow_indices().numpy()), shape=D.shape
         )
-        start = time.perf_counter()
+        start = now()
         scipy.sparse.linalg.expm_multiply(matrix, mesh.vertices.numpy(), start=0.0, stop=t, num=30, endpoint=True)
-        scipy_seconds = time.perf_counter() - start
+        scipy_seconds = now() - start
     print(json.dumps({
         "n_vertices": n_vertices, "seconds": seconds, "peak_gb": peak, "scipy": scipy_seconds,
         "products": info.matvecs, "steps": info.accepted_steps, "m_max": info.krylov_m_max,
@@ -125,20 +135,25 @@ def main(argv=None):
     parser.add_argument("--scipy-max", type=int, default=655362, help="largest |V| to run scipy on")
     parser.add_argument("--no-render", action="store_true")
     parser.add_argument("--no-save", action="store_true")
+    parser.add_argument("--threads", type=int, help="torch threads in each process (default: torch's)")
+    parser.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                        help="time stages by the wall clock, or by the process's CPU time (for loaded machines)")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out")
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         warnings.simplefilter("ignore")
-        run_child(args.child, args.scipy_max, not args.no_render, not args.no_save)
+        run_child(args.child, args.scipy_max, not args.no_render, not args.no_save, args.threads, args.clock)
         return None
     args.out.mkdir(parents=True, exist_ok=True)
+    load_before = os.getloadavg()[0]
     rows = []
     for size in args.sizes:
         runs = []
         for repeat in range(args.repeats):
             command = [sys.executable, __file__, "--child", str(size), "--scipy-max", str(args.scipy_max)]
-            command += ["--no-render"] * args.no_render + ["--no-save"] * args.no_save
+            command += ["--no-render"] * args.no_render + ["--no-save"] * args.no_save + ["--clock", args.clock]
+            command += ["--threads", str(args.threads)] if args.threads else []
             done = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ))
             if done.returncode:
                 raise SystemExit(f"|V| = {size} failed:\n{done.stderr}")
@@ -159,8 +174,9 @@ def main(argv=None):
     header = ["|V|"] + stages + ["whole job from arrays", "scipy expm_multiply", "scipy / whole job",
                                  "scipy / new field", "products (first, again)", "basis", "peak RSS, whole job (GB)", "peak RSS, all stages (GB)"]
     lines = [
-        f"{date.today()}, torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.machine()}, float64, "
-        f"median of {args.repeats} fresh processes; plot: {png.name}",
+        f"{date.today()}, torch {torch.__version__}, {args.threads or torch.get_num_threads()} threads, {platform.machine()}, "
+        f"float64, {args.clock} clock, median of {args.repeats} fresh processes, load average "
+        f"{load_before:.1f} before and {os.getloadavg()[0]:.1f} after; plot: {png.name}",
         "",
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
