@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from helpers import bumpy_sphere, random_tangent_field
-from torchflow.flowlines import FlowlineEscapeWarning, escaped_flowlines
+from torchflow.flow import FlowlineEscapeWarning, escaped_flowlines
 
 # The module, not the function of the same name that torchflow exports.
-flowlines_module = importlib.import_module("torchflow.flowlines")
+flowlines_module = importlib.import_module("torchflow.flow")
 
 
 def escaped_reference(mesh, v, points, times, factor):
@@ -136,7 +136,7 @@ def test_inconsistent_edges_are_the_two_face_edges_traversed_one_way():
 
 # ---------------------------------------------------------------------------- geometry
 def test_hat_gradients_are_the_rotated_opposite_edges_over_twice_the_area():
-    from torchflow.operators.grad import hat_gradients, rotated_edges
+    from torchflow.operators.gradient import hat_gradients, rotated_edges
 
     mesh = bumpy_sphere(2)
     gradients = hat_gradients(mesh.vertices, mesh.faces)
