@@ -117,32 +117,39 @@ def edge_topology(faces) -> EdgeTopology:
             "remove them with torchflow.validation.repair_mesh before building the topology"
         )
     tails = faces.reshape(-1)
-    heads = faces[:, [1, 2, 0]].reshape(-1)
+    # faces[:, [1, 2, 0]] without advanced indexing (several times slower on the CPU).
+    heads = torch.empty_like(faces)
+    heads[:, :2] = faces[:, 1:]
+    heads[:, 2] = faces[:, 0]
+    heads = heads.reshape(-1)
     lower = torch.minimum(tails, heads)
     upper = torch.maximum(tails, heads)
     # One integer key per undirected edge: a single stable sort groups the half-edges by edge
     # (ascending ids within an edge), and the edge table, counts and inverse follow from it.
     stride = int(faces.max()) + 1 if faces.numel() else 1
-    keys, halfedges_by_edge = torch.sort(lower * stride + upper, stable=True)
+    keys, halfedges_by_edge = torch.sort(torch.add(upper, lower, alpha=stride), stable=True)
+    del lower, upper
     is_first = torch.ones_like(keys, dtype=torch.bool)
-    is_first[1:] = keys[1:] != keys[:-1]
+    torch.ne(keys[1:], keys[:-1], out=is_first[1:])
     edge_start = is_first.nonzero().flatten()
-    edge_of_sorted = torch.cumsum(is_first, 0) - 1
+    edge_of_sorted = torch.cumsum(is_first, 0).sub_(1)
     edge_keys = keys.index_select(0, edge_start)
-    counts = torch.diff(edge_start, append=edge_start.new_tensor([keys.numel()]))
+    del keys
+    counts = torch.diff(edge_start, append=edge_start.new_tensor([is_first.numel()]))
     # The two half-edges of a two-face edge are neighbours in the sorted order.
     twin_sorted = torch.where(is_first, halfedges_by_edge.roll(-1), halfedges_by_edge.roll(1))
-    twin_sorted = torch.where(counts.index_select(0, edge_of_sorted) == 2, twin_sorted, -1)
-    scattered = torch.empty((2, keys.numel()), dtype=torch.long, device=faces.device)
-    scattered.index_copy_(1, halfedges_by_edge, torch.stack([edge_of_sorted, twin_sorted]))
+    twin_sorted.masked_fill_(counts.index_select(0, edge_of_sorted) != 2, -1)
+    face_edges = torch.empty_like(edge_of_sorted).index_copy_(0, halfedges_by_edge, edge_of_sorted)
+    twin = torch.empty_like(twin_sorted).index_copy_(0, halfedges_by_edge, twin_sorted)
+    lower_end = edge_keys // stride
     return EdgeTopology(
-        edges=torch.stack([edge_keys // stride, edge_keys % stride], dim=1),
-        face_edges=scattered[0].reshape(-1, 3),
+        edges=torch.stack([lower_end, edge_keys - lower_end * stride], dim=1),
+        face_edges=face_edges.reshape(-1, 3),
         edge_face_count=counts,
         halfedge_forward=(tails < heads).reshape(-1, 3),
         halfedges_by_edge=halfedges_by_edge,
         edge_start=edge_start,
-        halfedge_twin=scattered[1].reshape(-1, 3),
+        halfedge_twin=twin.reshape(-1, 3),
     )
 
 
@@ -419,27 +426,47 @@ def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology
     counted on the faces around them by :func:`_corner_graph_fan_count`.
     """
     twin = topo.halfedge_twin.reshape(-1)
-    corner = torch.arange(twin.numel(), device=faces.device)
+    n_corners = twin.numel()
+    corner = torch.arange(n_corners, device=faces.device)
     has_twin = twin >= 0
-    successor = torch.where(has_twin, twin - twin % 3 + (twin % 3 + 1) % 3, -1)
+    # A sentinel corner `stop`, its own successor, where a walk stays once it is over: the walks
+    # move in place, and the arrays are compacted only when half of them have ended (masking
+    # them at every step costs more than the steps themselves).
+    stop = n_corners
+    successor = torch.full((n_corners + 1,), stop, dtype=torch.long, device=faces.device)
+    # The corner after the twin in its face: the next one, or two back from a face's last corner.
+    successor[:-1] = torch.where(has_twin, torch.where(twin % 3 == 2, twin - 2, twin + 1), stop)
     # Corner a's incoming half-edge is (a + 2) % 3 of its face: no twin there begins an open fan.
-    begins = ~has_twin.view(-1, 3).roll(1, dims=1).reshape(-1)
+    ends = has_twin.view(-1, 3)
+    begins = torch.empty_like(ends)
+    torch.logical_not(ends[:, 2], out=begins[:, 0])
+    torch.logical_not(ends[:, :2], out=begins[:, 1:])
     vertex = faces.reshape(-1)
     valence = torch.bincount(vertex, minlength=n_vertices)
-    preference = torch.where(begins, corner, corner + corner.numel())
-    start = torch.full((n_vertices,), 2 * corner.numel(), device=faces.device).scatter_reduce(
+    preference = torch.where(begins.reshape(-1), corner, corner + n_corners)
+    start = torch.full((n_vertices,), 2 * n_corners, device=faces.device).scatter_reduce(
         0, vertex, preference, reduce="amin"
     )
     walking = (valence > 0).nonzero().flatten()
-    first = start.index_select(0, walking) % corner.numel()
-    length = torch.ones_like(walking)
+    first = start.index_select(0, walking)
+    first = torch.where(first >= n_corners, first - n_corners, first)
     current = successor.index_select(0, first)
+    length = torch.ones_like(walking)
     covered = torch.zeros_like(valence)
-    while walking.numel():
-        moving = (current >= 0) & (current != first)
-        covered.index_copy_(0, walking[~moving], length[~moving])
-        walking, first, length = walking[moving], first[moving], length[moving] + 1
-        current = successor.index_select(0, current[moving])
+    while True:
+        # A closed fan's walk is over when it is back at its first corner, an open one at its end.
+        current.masked_fill_(current == first, stop)
+        moving = current != stop
+        count = int(moving.sum())
+        if count == 0:
+            covered.index_copy_(0, walking, length)
+            break
+        if count <= walking.numel() // 2:
+            covered.index_copy_(0, walking[~moving], length[~moving])
+            walking, first, length, current = walking[moving], first[moving], length[moving] + 1, current[moving]
+        else:
+            length += moving
+        current = successor.index_select(0, current)
     fans = (valence > 0).long()
     pinched = ((covered != valence) & (valence > 0)).nonzero().flatten()
     if pinched.numel():
@@ -492,7 +519,10 @@ def inconsistent_edges(faces, *, topology: Optional[EdgeTopology] = None) -> tor
     make three faces pairwise consistent.
     """
     topo = _topology(faces, topology)
-    forward_count = torch.zeros_like(topo.edge_face_count).scatter_add_(
-        0, topo.face_edges.reshape(-1), topo.halfedge_forward.reshape(-1).long()
-    )
-    return ((topo.edge_face_count == 2) & (forward_count != 1)).nonzero().flatten()
+    two_faces = (topo.edge_face_count == 2).nonzero().flatten()
+    starts = topo.edge_start.index_select(0, two_faces)
+    forward = topo.halfedge_forward.reshape(-1)
+    # The two half-edges of such an edge sit next to each other in halfedges_by_edge.
+    first = forward.index_select(0, topo.halfedges_by_edge.index_select(0, starts))
+    second = forward.index_select(0, topo.halfedges_by_edge.index_select(0, starts + 1))
+    return two_faces[first == second]
