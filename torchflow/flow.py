@@ -19,7 +19,6 @@ up (thesis Fig. 6.12). Two checks make that visible instead of silent:
 Escaped flowlines are reported in ``Flowlines.escaped`` and by a
 :class:`FlowlineEscapeWarning`.
 """
-import math
 import warnings
 from dataclasses import dataclass, field as dataclass_field
 from pathlib import Path

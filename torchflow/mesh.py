@@ -505,7 +505,7 @@ def _read_off_lines(path):
     if len(body) < n_vertices + n_faces:
         raise MeshError(f"{path}: header announces {n_vertices} vertices and {n_faces} faces, file is shorter")
     vertices = np.asarray([[float(x) for x in row[:3]] for _, row in body[:n_vertices]], dtype=np.float64)
-    faces, written, face_lines = [], [], []
+    faces, face_lines = [], []
     for line_number, row in body[n_vertices : n_vertices + n_faces]:
         k = int(row[0])
         corners = [int(x) for x in row[1 : 1 + k]]
