@@ -14,6 +14,7 @@ incomplete (a short recurrence) or full (CGS2), ``orth="auto"`` choosing; the ba
 lives in the pooled buffer of :mod:`.workspace`. Design notes: docs/EXPM.md.
 """
 import functools
+import math
 
 import torch
 
@@ -26,6 +27,8 @@ ORTHOGONALIZATIONS = ("auto", "full", "incomplete")
 # Step-size search on a fixed basis: safety factor and the bounds of one shrink.
 _SAFETY = 0.9
 _MIN_SHRINK = 0.05
+# An accepted step whose error is below this share of its allowance is retried longer once.
+_FAR_BELOW = 1e-2
 # Error / allowance below which the basis is checked after every block (see _Stepper._step).
 _CLOSE = 1e3
 # Output times combined per basis product (see _Stepper._combine).
@@ -85,9 +88,8 @@ class Arnoldi:
     def norm(self, X):
         """‖X‖_w (0-d float64) for X of shape (n, k)."""
         if self.weights is None:
-            return torch.linalg.vector_norm(X).to(torch.float64)
-        columns = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
-        return torch.linalg.vector_norm(columns * self.root_weights)
+            return torch.linalg.vector_norm(_real(X)).to(torch.float64)
+        return torch.linalg.vector_norm(column_norms(X) * self.root_weights)
 
     def _dual(self, w):
         """The flat vector whose plain dot product with a flat block is ⟨block, w⟩_w."""
@@ -108,11 +110,10 @@ class Arnoldi:
         first = 0 if window is None else max(0, j + 1 - window)
         basis = self.V[first:j + 1].view(j + 1 - first, n * k)
         flat = w.view(n * k)
-        # basis.conj(): the Hermitian product (a no-op view for real blocks).
-        coefficients = basis.conj() @ self._dual(w)
+        coefficients = _dots(basis, self._dual(w))
         flat.addmv_(basis.T, coefficients, alpha=-1)
         if window is None:
-            correction = basis.conj() @ self._dual(w)
+            correction = _dots(basis, self._dual(w))
             flat.addmv_(basis.T, correction, alpha=-1)
             coefficients = coefficients + correction
         coefficients = coefficients.to(self.H.dtype)
@@ -129,17 +130,31 @@ class Arnoldi:
         self.size = j + 1
 
     def exponentials(self, sign, steps):
-        """exp(sign·s·Ĥ)[:, 0] for every s in ``steps``: (len(steps), size + 1) float64.
+        """exp(sign·s·Ĥ)[:, 0] for every s in ``steps`` (increasing): (len(steps), size + 1) float64.
 
         Entries [..., :size] are the coefficients y(s) = exp(s H) e_1, entry [..., size]
-        is h_{m+1,m} e_mᵀ ∫_0^s exp(u H) e_1 du (see the module docstring).
+        is h_{m+1,m} e_mᵀ ∫_0^s exp(u H) e_1 du (see the module docstring). Successive
+        offsets are chained, exp(s_{i+1}Ĥ) e_1 = exp((s_{i+1} − s_i)Ĥ) exp(s_i Ĥ) e_1, with
+        one exponential per distinct increment: an equispaced grid then takes one or a few
+        exponentials of a short step (few squarings) instead of one per offset (at m = 128,
+        15 offsets: 260 ms). The rounding of the chain adds up to that of one exponential
+        of the whole step, ε‖sĤ‖.
         """
         m = self.size
         augmented = self.H.new_zeros((m + 1, m + 1))
         augmented[:m, :m] = self.H[:m, :m]
         augmented[m, m - 1] = self.H[m, m - 1]
-        scales = torch.tensor(steps, dtype=torch.float64, device=self.H.device) * sign
-        return torch.linalg.matrix_exp(scales[:, None, None] * augmented)[..., 0]
+        increments = [b - a for a, b in zip([0.0] + list(steps[:-1]), steps)]
+        distinct = sorted(set(increments))
+        scales = torch.tensor(distinct, dtype=torch.float64, device=self.H.device) * sign
+        propagators = torch.linalg.matrix_exp(scales[:, None, None] * augmented)
+        if len(steps) == 1:
+            return propagators[..., 0]
+        which = [distinct.index(increment) for increment in increments]
+        columns = [propagators[which[0], :, 0]]
+        for index in which[1:]:
+            columns.append(propagators[index] @ columns[-1])
+        return torch.stack(columns)
 
     def hessenberg_norm(self):
         """‖H_m‖₁ (0-d), a lower estimate of ‖A‖₁ on the Krylov space."""
@@ -154,6 +169,34 @@ class Arnoldi:
             return (coefficients.to(self.dtype) @ basis).view(q, n, k)
         torch.mm(coefficients.to(self.dtype), basis, out=out.view(q, n * k))
         return out
+
+
+def _real(X):
+    """The real view of X (its real and imaginary parts as a last axis of 2), or X if real."""
+    return torch.view_as_real(X) if X.is_complex() else X
+
+
+def column_norms(X):
+    """‖X_c‖ (k,) float64 of the columns of an (n, k) block.
+
+    Through the real view for complex X: torch's complex norm kernel is about 20× slower
+    on the CPU (n = 65536: 1.7 ms against 0.07 ms).
+    """
+    if X.is_complex():
+        return torch.linalg.vector_norm(torch.view_as_real(X), dim=(0, 2)).to(torch.float64)
+    return torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+
+
+def _dots(basis, w):
+    """The Hermitian products ⟨V_i, w⟩ = V_iᴴ w of the rows of ``basis`` (j, N) with w (N,).
+
+    As conj(V w̄): conjugating the one vector w, not the j rows (a product with
+    ``basis.conj()`` copies the whole conjugated basis first: 84 ms instead of 10 ms for
+    64 rows of 65536).
+    """
+    if not w.is_complex():
+        return basis @ w
+    return torch.mv(basis, w.conj().resolve_conj()).conj()
 
 
 def hessenberg_dtype(dtype):
@@ -280,10 +323,10 @@ class _Stepper:
         length = sweep.times[-1]
         tau = 0.0
         position = 0
-        reference = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+        reference = column_norms(X)
         accumulated = torch.zeros_like(reference)
         while position < len(sweep.times):
-            norms = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+            norms = column_norms(X)
             reference = torch.maximum(reference, norms)
             self.spread = self._spread(reference, norms)
             remaining = length - tau
@@ -315,7 +358,7 @@ class _Stepper:
             self.info.krylov_sizes.append(m)
             rounding = cancellation + _EPS64 * step * arnoldi.hessenberg_norm() * mass * self.spread
             accumulated = accumulated + local_error + rounding + dropped
-            reference = torch.maximum(reference, torch.linalg.vector_norm(X, dim=0).to(torch.float64))
+            reference = torch.maximum(reference, column_norms(X))
             estimates[outputs] = float((accumulated / reference.clamp_min(torch.finfo(torch.float64).tiny)).max())
             position = count
             tau = length if final else tau + step
@@ -391,7 +434,7 @@ class _Stepper:
             weights = None  # zero columns stay zero whatever their weight
         beta = arnoldi.start(X, weights)
         per_unit_time = self.tol * reference / length
-        next_check = self.check_every
+        next_check, last = self.check_every, None
         while True:
             arnoldi.extend(self.window)
             m = arnoldi.size
@@ -405,13 +448,15 @@ class _Stepper:
             excess = self._excess(local_error, per_unit_time * remaining)
             if excess <= 1 or m == capacity:
                 break
-            # Close to the target the error falls by a large factor per block: check each one.
-            next_check = m + (1 if excess < _CLOSE else self.check_every)
-        step = remaining
+            next_check, last = m + self._blocks_to_next_check(m, excess, last), (m, excess)
+        step, order = remaining, max(m - 1, 1)
         while excess > 1:
             self.info.rejected_steps += 1
-            # err ∝ h^m and the allowance ∝ h once the series converges: excess ∝ h^(m-1).
-            shrink = _SAFETY * excess ** (-1.0 / max(m - 1, 1))
+            # err ∝ h^m and the allowance ∝ h once the series converges: excess ∝ h^(m-1)
+            # at first; then the order measured by the last two trials (while the step is
+            # still long for the basis, the error falls much faster than h^(m-1)).
+            shrink = _SAFETY * excess ** (-1.0 / order)
+            previous = (step, excess)
             step *= min(_SAFETY, max(_MIN_SHRINK, shrink))
             if step <= 1e-14 * length:
                 raise RuntimeError(
@@ -420,7 +465,36 @@ class _Stepper:
                 )
             local_error = self._local_error(sign, step, beta)
             excess = self._excess(local_error, per_unit_time * step)
+            if 0 < excess < previous[1]:
+                order = max(1.0, math.log(previous[1] / excess) / math.log(previous[0] / step))
+        if step < remaining and excess < _FAR_BELOW:
+            # The last shrink went far below the target: one step between it and the
+            # rejected one, at the order just measured, costs an exponential but no product.
+            longer = min(step * (_SAFETY / max(excess, _EPS64)) ** (1.0 / order), _SAFETY * previous[0])
+            if longer > step:
+                error = self._local_error(sign, longer, beta)
+                if self._excess(error, per_unit_time * longer) <= 1:
+                    step, local_error = longer, error
         return step, local_error, beta
+
+    def _blocks_to_next_check(self, m, excess, last):
+        """Blocks to add before the next convergence check, from this one (m, excess) and ``last``.
+
+        Each check is an (m+1)-sized exponential, which at m ≈ 100 costs several products.
+        While the estimate falls, the blocks still needed are extrapolated from the last two
+        checks (log excess linear in m), and the next check comes after half of them: the
+        error falls ever faster as the basis grows, so the straight line overestimates what
+        is left and half of it stays short of the point of convergence. The stride is at
+        most max(check_every, m / 4) (so an overshoot costs at most a quarter more blocks).
+        Without a fall to extrapolate: every block close to the target (excess below
+        1000, where the error drops by a large factor per block), else every
+        ``check_every`` blocks.
+        """
+        if last is None or not 0 < excess < last[1]:
+            return 1 if excess < _CLOSE else self.check_every
+        rate = math.log(last[1] / excess) / (m - last[0])
+        needed = math.log(excess) / rate
+        return int(min(max(1, needed // 2), max(self.check_every, m // 4)))
 
     def _local_error(self, sign, step, beta):
         """Estimated error (k,) of the current basis over a step of length ``step``."""
