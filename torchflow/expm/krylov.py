@@ -31,8 +31,11 @@ _MIN_SHRINK = 0.05
 _FAR_BELOW = 1e-2
 # Error / allowance below which the basis is checked after every block (see _Stepper._step).
 _CLOSE = 1e3
-# Output times combined per basis product (see _Stepper._combine).
-_CHUNK = 8
+# Output times combined per basis product (see _chunks): the cost of packing the basis
+# blocks for one product, in offsets (one thread, |V| = 163842, k = 3, 44 blocks: a
+# product for 4 offsets takes 140 ms, for 30 offsets 274 ms), and the most per product.
+_PACKING = 20
+_LONGEST_RUN = 256
 _EPS64 = torch.finfo(torch.float64).eps
 # orth="auto" with n up to this: full orthogonalisation, basis up to n (exact after n blocks).
 FULL_BELOW = 128
@@ -197,6 +200,31 @@ def _dots(basis, w):
     if not w.is_complex():
         return basis @ w
     return torch.mv(basis, w.conj().resolve_conj()).conj()
+
+
+def _chunks(lengths):
+    """Split offsets 0 … q−1 into runs [(start, stop)] that share one product with the basis.
+
+    A run of r offsets whose longest needs s blocks costs about s·(r + _PACKING): the
+    BLAS product packs the s basis blocks once per run, which costs as much as combining
+    ``_PACKING`` more offsets. The split minimises that sum (a shortest path over the
+    offsets, runs of at most ``_LONGEST_RUN``); early offsets, which need few blocks,
+    get runs of their own only where that pays.
+    """
+    q = len(lengths)
+    best, cut = [0.0] + [math.inf] * q, [0] * (q + 1)
+    for stop in range(1, q + 1):
+        size = 0
+        for start in range(stop - 1, max(0, stop - _LONGEST_RUN) - 1, -1):
+            size = max(size, lengths[start])
+            cost = best[start] + size * (stop - start + _PACKING)
+            if cost < best[stop]:
+                best[stop], cut[stop] = cost, start
+    runs, stop = [], q
+    while stop > 0:
+        runs.append((cut[stop], stop))
+        stop = cut[stop]
+    return runs[::-1]
 
 
 def hessenberg_dtype(dtype):
@@ -387,8 +415,9 @@ class _Stepper:
         Returns the value at the last offset (the step's end, (n, k)) and the error (k,)
         of truncating y. Truncation: early offsets need few basis blocks (y_i(s) decays
         like (s‖A‖)^i / i!), so coefficients below 1e-2·tol·‖X‖_ref (the smallest column
-        in weighted units) are dropped from the tail and the offsets, in chunks, use only
-        the leading blocks they need; the dropped mass bounds the truncation error.
+        in weighted units) are dropped from the tail, and each chunk of offsets (see
+        :func:`_chunks`) uses only the leading blocks it needs; the dropped mass bounds
+        the truncation error. A step end that is no output is its own product.
         """
         q, m = coefficients.shape
         live = self.spread > 0
@@ -397,20 +426,21 @@ class _Stepper:
         positions = torch.arange(1, m + 1, device=coefficients.device)
         lengths = (significant * positions).max(1).values.clamp_min(1).tolist()
         kept = torch.zeros((q, m), dtype=torch.bool, device=coefficients.device)
-        for start in range(0, q, _CHUNK):
-            stop = min(q, start + _CHUNK)
+        values = None
+        for start, stop in _chunks(lengths[: len(outputs)]):
             size = max(lengths[start:stop])
             kept[start:stop, :size] = True
             written = outputs[start:stop]
             block = coefficients[start:stop, :size]
-            consecutive = len(written) == stop - start and written == list(range(written[0], written[0] + len(written)))
-            if consecutive and result.dtype == self.arnoldi.dtype:
+            if written == list(range(written[0], written[0] + len(written))) and result.dtype == self.arnoldi.dtype:
                 # Consecutive outputs: the product lands in the result directly.
                 values = self.arnoldi.combine(block, out=result[written[0]:written[-1] + 1])
             else:
                 values = self.arnoldi.combine(block)
-                if written:
-                    result[written] = values[: len(written)].to(result.dtype)
+                result[written] = values.to(result.dtype)
+        if q > len(outputs):
+            kept[-1, : lengths[-1]] = True
+            values = self.arnoldi.combine(coefficients[-1:, : lengths[-1]])
         dropped = torch.where(kept, 0.0, coefficients.abs()).sum(1).max() * self.spread
         return values[-1], dropped
 
