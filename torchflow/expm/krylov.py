@@ -27,8 +27,10 @@ ORTHOGONALIZATIONS = ("auto", "full", "incomplete")
 # Step-size search on a fixed basis: safety factor and the bounds of one shrink.
 _SAFETY = 0.9
 _MIN_SHRINK = 0.05
-# An accepted step whose error is below this share of its allowance is retried longer once.
-_FAR_BELOW = 1e-2
+# An accepted step whose error is below this share of its allowance is retried longer
+# once, aiming at this share.
+_FAR_BELOW = 0.1
+_RETRY_TARGET = 0.5
 # Error / allowance below which the basis is checked after every block (see _Stepper._step).
 _CLOSE = 1e3
 # Output times combined per basis product (see _chunks): the cost of packing the basis
@@ -36,6 +38,8 @@ _CLOSE = 1e3
 # product for 4 offsets takes 140 ms, for 30 offsets 274 ms), and the most per product.
 _PACKING = 20
 _LONGEST_RUN = 256
+# Complex Gram–Schmidt with at most this many basis blocks: a dot product per block.
+_FEW_DOTS = 4
 _EPS64 = torch.finfo(torch.float64).eps
 # orth="auto" with n up to this: full orthogonalisation, basis up to n (exact after n blocks).
 FULL_BELOW = 128
@@ -195,10 +199,14 @@ def _dots(basis, w):
 
     As conj(V w̄): conjugating the one vector w, not the j rows (a product with
     ``basis.conj()`` copies the whole conjugated basis first: 84 ms instead of 10 ms for
-    64 rows of 65536).
+    64 rows of 65536); up to ``_FEW_DOTS`` rows one ``torch.vdot`` each, which needs no
+    conjugated copy at all (2 rows of 65536: 0.15 ms against 0.34 ms).
     """
     if not w.is_complex():
         return basis @ w
+    if len(basis) <= _FEW_DOTS:
+        # The short recurrence's few rows: torch.vdot reads the conjugate in place.
+        return torch.stack([torch.vdot(row, w) for row in basis])
     return torch.mv(basis, w.conj().resolve_conj()).conj()
 
 
@@ -479,13 +487,13 @@ class _Stepper:
             if excess <= 1 or m == capacity:
                 break
             next_check, last = m + self._blocks_to_next_check(m, excess, last), (m, excess)
-        step, order = remaining, max(m - 1, 1)
+        step, previous = remaining, None
         while excess > 1:
             self.info.rejected_steps += 1
-            # err ∝ h^m and the allowance ∝ h once the series converges: excess ∝ h^(m-1)
-            # at first; then the order measured by the last two trials (while the step is
-            # still long for the basis, the error falls much faster than h^(m-1)).
-            shrink = _SAFETY * excess ** (-1.0 / order)
+            # err ∝ h^m and the allowance ∝ h once the series converges: excess ∝ h^(m-1).
+            # Longer steps, not yet in that regime, have a smaller local order (their error
+            # falls more slowly with h), so this shrink never overshoots by much.
+            shrink = _SAFETY * excess ** (-1.0 / max(m - 1, 1))
             previous = (step, excess)
             step *= min(_SAFETY, max(_MIN_SHRINK, shrink))
             if step <= 1e-14 * length:
@@ -495,16 +503,15 @@ class _Stepper:
                 )
             local_error = self._local_error(sign, step, beta)
             excess = self._excess(local_error, per_unit_time * step)
-            if 0 < excess < previous[1]:
-                order = max(1.0, math.log(previous[1] / excess) / math.log(previous[0] / step))
-        if step < remaining and excess < _FAR_BELOW:
-            # The last shrink went far below the target: one step between it and the
-            # rejected one, at the order just measured, costs an exponential but no product.
-            longer = min(step * (_SAFETY / max(excess, _EPS64)) ** (1.0 / order), _SAFETY * previous[0])
-            if longer > step:
-                error = self._local_error(sign, longer, beta)
-                if self._excess(error, per_unit_time * longer) <= 1:
-                    step, local_error = longer, error
+        if previous is not None and 0 < excess < _FAR_BELOW:
+            # Far below the target, with the rejected step above it: one step between the
+            # two (log excess interpolated in log h, aiming at _RETRY_TARGET) costs an
+            # exponential but no product, and can save a step.
+            fraction = math.log(previous[1] / _RETRY_TARGET) / math.log(previous[1] / excess)
+            longer = previous[0] * (step / previous[0]) ** fraction
+            error = self._local_error(sign, longer, beta)
+            if self._excess(error, per_unit_time * longer) <= 1:
+                step, local_error = longer, error
         return step, local_error, beta
 
     def _blocks_to_next_check(self, m, excess, last):
