@@ -278,9 +278,10 @@ def expm_multiply_krylov(
     orth_window : int
         Vectors kept in the incomplete recurrence (2 is the three-term recurrence).
     check_every : int
-        Basis blocks between convergence checks while the estimate is more than 1000
-        times the target (each check is one small exponential and one host sync);
-        closer than that, every block is checked.
+        Basis blocks between convergence checks while the estimate does not fall and
+        is more than 1000 times the target (each check is one small exponential and
+        one host sync); closer than that, every block; once it falls, the stride is
+        extrapolated from the fall (see ``_Stepper._blocks_to_next_check``).
     observer : object, optional
         For the adjoint: ``observer.step(sign, arnoldi, start, step, beta, X, window)``
         after every accepted step (see :meth:`_Stepper.run`), and
