@@ -14,6 +14,7 @@ incomplete (a short recurrence) or full (CGS2), ``orth="auto"`` choosing; the ba
 lives in the pooled buffer of :mod:`.workspace`. Design notes: docs/EXPM.md.
 """
 import functools
+import math
 
 import torch
 
@@ -26,10 +27,19 @@ ORTHOGONALIZATIONS = ("auto", "full", "incomplete")
 # Step-size search on a fixed basis: safety factor and the bounds of one shrink.
 _SAFETY = 0.9
 _MIN_SHRINK = 0.05
+# An accepted step whose error is below this share of its allowance is retried longer
+# once, aiming at this share.
+_FAR_BELOW = 0.1
+_RETRY_TARGET = 0.5
 # Error / allowance below which the basis is checked after every block (see _Stepper._step).
 _CLOSE = 1e3
-# Output times combined per basis product (see _Stepper._combine).
-_CHUNK = 8
+# Output times combined per basis product (see _chunks): the cost of packing the basis
+# blocks for one product, in offsets (one thread, |V| = 163842, k = 3, 44 blocks: a
+# product for 4 offsets takes 140 ms, for 30 offsets 274 ms), and the most per product.
+_PACKING = 20
+_LONGEST_RUN = 256
+# Complex Gram–Schmidt with at most this many basis blocks: a dot product per block.
+_FEW_DOTS = 4
 _EPS64 = torch.finfo(torch.float64).eps
 # orth="auto" with n up to this: full orthogonalisation, basis up to n (exact after n blocks).
 FULL_BELOW = 128
@@ -85,9 +95,8 @@ class Arnoldi:
     def norm(self, X):
         """‖X‖_w (0-d float64) for X of shape (n, k)."""
         if self.weights is None:
-            return torch.linalg.vector_norm(X).to(torch.float64)
-        columns = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
-        return torch.linalg.vector_norm(columns * self.root_weights)
+            return torch.linalg.vector_norm(_real(X)).to(torch.float64)
+        return torch.linalg.vector_norm(column_norms(X) * self.root_weights)
 
     def _dual(self, w):
         """The flat vector whose plain dot product with a flat block is ⟨block, w⟩_w."""
@@ -108,11 +117,10 @@ class Arnoldi:
         first = 0 if window is None else max(0, j + 1 - window)
         basis = self.V[first:j + 1].view(j + 1 - first, n * k)
         flat = w.view(n * k)
-        # basis.conj(): the Hermitian product (a no-op view for real blocks).
-        coefficients = basis.conj() @ self._dual(w)
+        coefficients = _dots(basis, self._dual(w))
         flat.addmv_(basis.T, coefficients, alpha=-1)
         if window is None:
-            correction = basis.conj() @ self._dual(w)
+            correction = _dots(basis, self._dual(w))
             flat.addmv_(basis.T, correction, alpha=-1)
             coefficients = coefficients + correction
         coefficients = coefficients.to(self.H.dtype)
@@ -129,17 +137,31 @@ class Arnoldi:
         self.size = j + 1
 
     def exponentials(self, sign, steps):
-        """exp(sign·s·Ĥ)[:, 0] for every s in ``steps``: (len(steps), size + 1) float64.
+        """exp(sign·s·Ĥ)[:, 0] for every s in ``steps`` (increasing): (len(steps), size + 1) float64.
 
         Entries [..., :size] are the coefficients y(s) = exp(s H) e_1, entry [..., size]
-        is h_{m+1,m} e_mᵀ ∫_0^s exp(u H) e_1 du (see the module docstring).
+        is h_{m+1,m} e_mᵀ ∫_0^s exp(u H) e_1 du (see the module docstring). Successive
+        offsets are chained, exp(s_{i+1}Ĥ) e_1 = exp((s_{i+1} − s_i)Ĥ) exp(s_i Ĥ) e_1, with
+        one exponential per distinct increment: an equispaced grid then takes one or a few
+        exponentials of a short step (few squarings) instead of one per offset (at m = 128,
+        15 offsets: 260 ms). The rounding of the chain adds up to that of one exponential
+        of the whole step, ε‖sĤ‖.
         """
         m = self.size
         augmented = self.H.new_zeros((m + 1, m + 1))
         augmented[:m, :m] = self.H[:m, :m]
         augmented[m, m - 1] = self.H[m, m - 1]
-        scales = torch.tensor(steps, dtype=torch.float64, device=self.H.device) * sign
-        return torch.linalg.matrix_exp(scales[:, None, None] * augmented)[..., 0]
+        increments = [b - a for a, b in zip([0.0] + list(steps[:-1]), steps)]
+        distinct = sorted(set(increments))
+        scales = torch.tensor(distinct, dtype=torch.float64, device=self.H.device) * sign
+        propagators = torch.linalg.matrix_exp(scales[:, None, None] * augmented)
+        if len(steps) == 1:
+            return propagators[..., 0]
+        which = [distinct.index(increment) for increment in increments]
+        columns = [propagators[which[0], :, 0]]
+        for index in which[1:]:
+            columns.append(propagators[index] @ columns[-1])
+        return torch.stack(columns)
 
     def hessenberg_norm(self):
         """‖H_m‖₁ (0-d), a lower estimate of ‖A‖₁ on the Krylov space."""
@@ -154,6 +176,63 @@ class Arnoldi:
             return (coefficients.to(self.dtype) @ basis).view(q, n, k)
         torch.mm(coefficients.to(self.dtype), basis, out=out.view(q, n * k))
         return out
+
+
+def _real(X):
+    """The real view of X (its real and imaginary parts as a last axis of 2), or X if real."""
+    return torch.view_as_real(X) if X.is_complex() else X
+
+
+def column_norms(X):
+    """‖X_c‖ (k,) float64 of the columns of an (n, k) block.
+
+    Through the real view for complex X: torch's complex norm kernel is about 20× slower
+    on the CPU (n = 65536: 1.7 ms against 0.07 ms).
+    """
+    if X.is_complex():
+        return torch.linalg.vector_norm(torch.view_as_real(X), dim=(0, 2)).to(torch.float64)
+    return torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+
+
+def _dots(basis, w):
+    """The Hermitian products ⟨V_i, w⟩ = V_iᴴ w of the rows of ``basis`` (j, N) with w (N,).
+
+    As conj(V w̄): conjugating the one vector w, not the j rows (a product with
+    ``basis.conj()`` copies the whole conjugated basis first: 84 ms instead of 10 ms for
+    64 rows of 65536); up to ``_FEW_DOTS`` rows one ``torch.vdot`` each, which needs no
+    conjugated copy at all (2 rows of 65536: 0.15 ms against 0.34 ms).
+    """
+    if not w.is_complex():
+        return basis @ w
+    if len(basis) <= _FEW_DOTS:
+        # The short recurrence's few rows: torch.vdot reads the conjugate in place.
+        return torch.stack([torch.vdot(row, w) for row in basis])
+    return torch.mv(basis, w.conj().resolve_conj()).conj()
+
+
+def _chunks(lengths):
+    """Split offsets 0 … q−1 into runs [(start, stop)] that share one product with the basis.
+
+    A run of r offsets whose longest needs s blocks costs about s·(r + _PACKING): the
+    BLAS product packs the s basis blocks once per run, which costs as much as combining
+    ``_PACKING`` more offsets. The split minimises that sum (a shortest path over the
+    offsets, runs of at most ``_LONGEST_RUN``); early offsets, which need few blocks,
+    get runs of their own only where that pays.
+    """
+    q = len(lengths)
+    best, cut = [0.0] + [math.inf] * q, [0] * (q + 1)
+    for stop in range(1, q + 1):
+        size = 0
+        for start in range(stop - 1, max(0, stop - _LONGEST_RUN) - 1, -1):
+            size = max(size, lengths[start])
+            cost = best[start] + size * (stop - start + _PACKING)
+            if cost < best[stop]:
+                best[stop], cut[stop] = cost, start
+    runs, stop = [], q
+    while stop > 0:
+        runs.append((cut[stop], stop))
+        stop = cut[stop]
+    return runs[::-1]
 
 
 def hessenberg_dtype(dtype):
@@ -199,9 +278,10 @@ def expm_multiply_krylov(
     orth_window : int
         Vectors kept in the incomplete recurrence (2 is the three-term recurrence).
     check_every : int
-        Basis blocks between convergence checks while the estimate is more than 1000
-        times the target (each check is one small exponential and one host sync);
-        closer than that, every block is checked.
+        Basis blocks between convergence checks while the estimate does not fall and
+        is more than 1000 times the target (each check is one small exponential and
+        one host sync); closer than that, every block; once it falls, the stride is
+        extrapolated from the fall (see ``_Stepper._blocks_to_next_check``).
     observer : object, optional
         For the adjoint: ``observer.step(sign, arnoldi, start, step, beta, X, window)``
         after every accepted step (see :meth:`_Stepper.run`), and
@@ -280,10 +360,10 @@ class _Stepper:
         length = sweep.times[-1]
         tau = 0.0
         position = 0
-        reference = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+        reference = column_norms(X)
         accumulated = torch.zeros_like(reference)
         while position < len(sweep.times):
-            norms = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+            norms = column_norms(X)
             reference = torch.maximum(reference, norms)
             self.spread = self._spread(reference, norms)
             remaining = length - tau
@@ -315,7 +395,7 @@ class _Stepper:
             self.info.krylov_sizes.append(m)
             rounding = cancellation + _EPS64 * step * arnoldi.hessenberg_norm() * mass * self.spread
             accumulated = accumulated + local_error + rounding + dropped
-            reference = torch.maximum(reference, torch.linalg.vector_norm(X, dim=0).to(torch.float64))
+            reference = torch.maximum(reference, column_norms(X))
             estimates[outputs] = float((accumulated / reference.clamp_min(torch.finfo(torch.float64).tiny)).max())
             position = count
             tau = length if final else tau + step
@@ -344,8 +424,9 @@ class _Stepper:
         Returns the value at the last offset (the step's end, (n, k)) and the error (k,)
         of truncating y. Truncation: early offsets need few basis blocks (y_i(s) decays
         like (s‖A‖)^i / i!), so coefficients below 1e-2·tol·‖X‖_ref (the smallest column
-        in weighted units) are dropped from the tail and the offsets, in chunks, use only
-        the leading blocks they need; the dropped mass bounds the truncation error.
+        in weighted units) are dropped from the tail, and each chunk of offsets (see
+        :func:`_chunks`) uses only the leading blocks it needs; the dropped mass bounds
+        the truncation error. A step end that is no output is its own product.
         """
         q, m = coefficients.shape
         live = self.spread > 0
@@ -354,20 +435,21 @@ class _Stepper:
         positions = torch.arange(1, m + 1, device=coefficients.device)
         lengths = (significant * positions).max(1).values.clamp_min(1).tolist()
         kept = torch.zeros((q, m), dtype=torch.bool, device=coefficients.device)
-        for start in range(0, q, _CHUNK):
-            stop = min(q, start + _CHUNK)
+        values = None
+        for start, stop in _chunks(lengths[: len(outputs)]):
             size = max(lengths[start:stop])
             kept[start:stop, :size] = True
             written = outputs[start:stop]
             block = coefficients[start:stop, :size]
-            consecutive = len(written) == stop - start and written == list(range(written[0], written[0] + len(written)))
-            if consecutive and result.dtype == self.arnoldi.dtype:
+            if written == list(range(written[0], written[0] + len(written))) and result.dtype == self.arnoldi.dtype:
                 # Consecutive outputs: the product lands in the result directly.
                 values = self.arnoldi.combine(block, out=result[written[0]:written[-1] + 1])
             else:
                 values = self.arnoldi.combine(block)
-                if written:
-                    result[written] = values[: len(written)].to(result.dtype)
+                result[written] = values.to(result.dtype)
+        if q > len(outputs):
+            kept[-1, : lengths[-1]] = True
+            values = self.arnoldi.combine(coefficients[-1:, : lengths[-1]])
         dropped = torch.where(kept, 0.0, coefficients.abs()).sum(1).max() * self.spread
         return values[-1], dropped
 
@@ -391,7 +473,7 @@ class _Stepper:
             weights = None  # zero columns stay zero whatever their weight
         beta = arnoldi.start(X, weights)
         per_unit_time = self.tol * reference / length
-        next_check = self.check_every
+        next_check, last = self.check_every, None
         while True:
             arnoldi.extend(self.window)
             m = arnoldi.size
@@ -405,13 +487,15 @@ class _Stepper:
             excess = self._excess(local_error, per_unit_time * remaining)
             if excess <= 1 or m == capacity:
                 break
-            # Close to the target the error falls by a large factor per block: check each one.
-            next_check = m + (1 if excess < _CLOSE else self.check_every)
-        step = remaining
+            next_check, last = m + self._blocks_to_next_check(m, excess, last), (m, excess)
+        step, previous = remaining, None
         while excess > 1:
             self.info.rejected_steps += 1
             # err ∝ h^m and the allowance ∝ h once the series converges: excess ∝ h^(m-1).
+            # Longer steps, not yet in that regime, have a smaller local order (their error
+            # falls more slowly with h), so this shrink never overshoots by much.
             shrink = _SAFETY * excess ** (-1.0 / max(m - 1, 1))
+            previous = (step, excess)
             step *= min(_SAFETY, max(_MIN_SHRINK, shrink))
             if step <= 1e-14 * length:
                 raise RuntimeError(
@@ -420,7 +504,35 @@ class _Stepper:
                 )
             local_error = self._local_error(sign, step, beta)
             excess = self._excess(local_error, per_unit_time * step)
+        if previous is not None and 0 < excess < _FAR_BELOW:
+            # Far below the target, with the rejected step above it: one step between the
+            # two (log excess interpolated in log h, aiming at _RETRY_TARGET) costs an
+            # exponential but no product, and can save a step.
+            fraction = math.log(previous[1] / _RETRY_TARGET) / math.log(previous[1] / excess)
+            longer = previous[0] * (step / previous[0]) ** fraction
+            error = self._local_error(sign, longer, beta)
+            if self._excess(error, per_unit_time * longer) <= 1:
+                step, local_error = longer, error
         return step, local_error, beta
+
+    def _blocks_to_next_check(self, m, excess, last):
+        """Blocks to add before the next convergence check, from this one (m, excess) and ``last``.
+
+        Each check is an (m+1)-sized exponential, which at m ≈ 100 costs several products.
+        While the estimate falls, the blocks still needed are extrapolated from the last two
+        checks (log excess linear in m), and the next check comes after half of them: the
+        error falls ever faster as the basis grows, so the straight line overestimates what
+        is left and half of it stays short of the point of convergence. The stride is at
+        most max(check_every, m / 4) (so an overshoot costs at most a quarter more blocks).
+        Without a fall to extrapolate: every block close to the target (excess below
+        1000, where the error drops by a large factor per block), else every
+        ``check_every`` blocks.
+        """
+        if last is None or not 0 < excess < last[1]:
+            return 1 if excess < _CLOSE else self.check_every
+        rate = math.log(last[1] / excess) / (m - last[0])
+        needed = math.log(excess) / rate
+        return int(min(max(1, needed // 2), max(self.check_every, m // 4)))
 
     def _local_error(self, sign, step, beta):
         """Estimated error (k,) of the current basis over a step of length ``step``."""
