@@ -13,11 +13,11 @@ def gather_rows(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 def dot_rows(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """(N,): the dot products of the rows of two (N, 3) tensors, ``(a * b).sum(1)``.
+    """(…, N): the dot products of the rows of two (…, N, 3) tensors (broadcast), ``(a * b).sum(-1)``.
 
     By columns: on the CPU a sum over a size-3 last axis is several times slower than two
     fused multiply-adds of columns. Differentiable.
     """
-    a0, a1, a2 = a.unbind(1)
-    b0, b1, b2 = b.unbind(1)
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
     return torch.addcmul(torch.addcmul(a0 * b0, a1, b1), a2, b2)

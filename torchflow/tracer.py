@@ -26,6 +26,7 @@ import torch
 from ._gather import gather_rows
 from .mesh import TriMesh
 from .field_checks import check_face_field, check_tangent
+from .fields.ops import tangential
 from .operators.gradient import hat_gradients
 
 __all__ = ["StopReason", "TraceResult", "Tracer", "trace"]
@@ -359,8 +360,7 @@ class _Walk:
         self.max_steps = max_steps
         self.direction = direction
         velocity = -v if direction == "backward" else v
-        normals = tracer.mesh.face_normals.detach()
-        velocity = velocity - (velocity * normals).sum(1, keepdim=True) * normals
+        velocity = tangential(velocity, tracer.mesh.face_normals.detach())
         self.speed = torch.linalg.vector_norm(velocity, dim=1)
         rates = torch.einsum("fac,fc->fa", tracer.gradients, velocity)
         scale = tracer.gradient_norms * self.speed[:, None]

@@ -8,12 +8,12 @@ faces (|F|, 3) long, f (|V|,) or (|V|, k).
 """
 import torch
 
-from .._gather import gather_rows
+from .._gather import dot_rows, gather_rows
 
 
 def tangential(v, normals):
     """v − ⟨v, N⟩ N: the part of each face vector in its tangent plane, (…, |F|, 3)."""
-    return v - (v * normals).sum(-1, keepdim=True) * normals
+    return v - dot_rows(v, normals).unsqueeze(-1) * normals
 
 
 def mean_norm(v, face_areas):
