@@ -51,9 +51,9 @@ def packet(X, Y):
 def to_torch(A):
     A = A.tocsr()
     A.sort_indices()
-    return torch.sparse_csr_tensor(
+    return tf.sparse.csr_tensor(
         torch.from_numpy(A.indptr.astype(np.int64)), torch.from_numpy(A.indices.astype(np.int64)),
-        torch.from_numpy(A.data), A.shape, check_invariants=True,
+        torch.from_numpy(A.data), A.shape,
     )
 
 

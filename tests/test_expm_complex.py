@@ -4,12 +4,14 @@ References: ``torch.linalg.matrix_exp`` in complex128 (values, and gradients by 
 own autograd through it), ``torch.autograd.gradcheck`` (finite differences in the real
 and imaginary parts) and scipy's ``expm``.
 """
+import warnings
+
 import numpy as np
 import pytest
 import scipy.linalg
 import torch
 
-from helpers import MatrixFree
+from helpers import MatrixFree, load_script
 from torchflow.expm import expm_multiply
 from torchflow.operators import csr_tensor
 
@@ -238,3 +240,19 @@ def test_stiff_midsize_A_runs_dense():
 def test_unknown_small_option():
     with pytest.raises(ValueError, match="small must be 'auto' or 'krylov'"):
         expm_multiply(torch.eye(3), torch.ones(3), 1.0, small="never")
+
+
+def test_schrodinger_example_runs_and_matches_the_dense_exponential(tmp_path):
+    example = load_script("examples/schrodinger.py")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the example prints no warning of torch's
+        rows = example.main(["--grid", "16", "--repeats", "1", "--no-scipy", "--out", str(tmp_path)])
+    assert (tmp_path / "schrodinger.png").is_file() and len(rows) == 2
+    H, X, Y = example.hamiltonian(16)
+    A = (-1j * H).tocsr()
+    psi0 = example.packet(X, Y)
+    end = example.T_END
+    psi = expm_multiply(example.to_torch(A), torch.from_numpy(psi0), end, tol=1e-12).numpy()
+    exact = scipy.linalg.expm(end * A.toarray()) @ psi0
+    assert np.abs(psi - exact).max() <= 1e-10 * np.abs(exact).max()
+    assert abs(np.linalg.norm(psi) - 1) <= 1e-12
