@@ -23,19 +23,20 @@ Usage::
 import argparse
 import datetime
 import os
-import statistics
 import sys
-import time
-import warnings
 
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
-warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-
+sys.path[:0] = [os.path.dirname(os.path.dirname(os.path.abspath(__file__))), os.path.dirname(os.path.abspath(__file__))]
+import torchflow  # noqa: E402
+from torchflow import fields  # noqa: E402
 from torchflow.expm import expm_multiply  # noqa: E402
+from torchflow.sparse import to_scipy, unchecked_csr  # noqa: E402
+
+from experiments.common import median_time  # noqa: E402
 
 SHARED_MESHES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "meshes")
 ICOSPHERE_SUBDIVISIONS = {642: 3, 2562: 4, 10242: 5, 40962: 6, 163842: 7, 655362: 8}
@@ -43,68 +44,15 @@ N_TIMES = 30
 FLOW_TIME = 0.2  # in units of r_M
 
 
-def _covariant_derivative_numpy(vertices, faces, field):
-    """D_v = I_FV [v]•ᵀ grad with numpy/scipy (used when torchflow's operators are missing)."""
-    corners = vertices[faces]  # (F, 3 corners, 3)
-    opposite = np.roll(corners, -1, axis=1)
-    edges = np.roll(corners, 1, axis=1) - opposite  # e_b = x_{b+2} − x_{b+1}, counter-clockwise
-    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    double_area = np.linalg.norm(cross, axis=1)
-    normals = cross / double_area[:, None]
-    hat_gradients = np.cross(normals[:, None, :], edges) / double_area[:, None, None]  # (F, 3, 3)
-    v = np.einsum("fb,fbd->fd", field[faces], hat_gradients)
-    face_area = double_area / 2
-    v /= (np.linalg.norm(v, axis=1) * face_area).sum() / face_area.sum()
-    vertex_area = np.bincount(faces.ravel(), np.repeat(face_area / 3, 3), minlength=len(vertices))
-    dots = np.einsum("fd,fbd->fb", v, hat_gradients)  # ⟨v_f, ∇φ_b⟩
-    weights = face_area[:, None] / (3 * vertex_area[faces])  # I_FV(p, f) for the corners p
-    rows = np.repeat(faces, 3, axis=1).ravel()
-    cols = np.tile(faces, (1, 3)).ravel()
-    values = (weights[:, :, None] * dots[:, None, :]).ravel()
-    matrix = scipy.sparse.csr_matrix((values, (rows, cols)), shape=(len(vertices),) * 2)
-    return matrix, np.sqrt(face_area.sum() / (4 * np.pi))
-
-
 def covariant_derivative_problem(vertices, faces, dtype=torch.float64):
-    """(D_v as torch CSR, X = vertex positions (n, 3), r_M) for v = β grad Z.
-
-    Uses ``torchflow.covariant_derivative`` when importable, otherwise builds D_v with
-    numpy following docs/METHOD.md.
-    """
-    vertices = np.asarray(vertices, dtype=np.float64)
-    faces = np.asarray(faces, dtype=np.int64)
-    try:
-        import torchflow
-        from torchflow.operators import grad
-
-        mesh = torchflow.TriMesh(torch.from_numpy(vertices), torch.from_numpy(faces), validate=False)
-        v = (grad(mesh) @ mesh.vertices[:, 2:3]).reshape(-1, 3)
-        area = mesh.face_areas
-        v = v / ((torch.linalg.vector_norm(v, dim=1) * area).sum() / area.sum())
-        matrix = torchflow.covariant_derivative(mesh, v).to(dtype)
-        radius = float(mesh.characteristic_length)
-    except ImportError:
-        scipy_matrix, radius = _covariant_derivative_numpy(vertices, faces, vertices[:, 2])
-        matrix = _to_torch_csr(scipy_matrix, dtype)
-    return matrix, torch.from_numpy(vertices).to(dtype), radius
-
-
-def _to_torch_csr(matrix, dtype):
-    return torch.sparse_csr_tensor(
-        torch.from_numpy(matrix.indptr).long(),
-        torch.from_numpy(matrix.indices).long(),
-        torch.from_numpy(matrix.data).to(dtype),
-        size=matrix.shape,
+    """(D_v as torch CSR, X = vertex positions (n, 3), r_M) for v = β grad Z (normalized)."""
+    mesh = torchflow.TriMesh(
+        torch.from_numpy(np.asarray(vertices, dtype=np.float64)), torch.from_numpy(np.asarray(faces, dtype=np.int64)),
+        validate=False,
     )
-
-
-def _to_scipy(matrix):
-    values = matrix.values()
-    values = values.clone() if values.is_complex() else values.double()
-    return scipy.sparse.csr_matrix(
-        (values.numpy(), matrix.col_indices().numpy(), matrix.crow_indices().numpy()),
-        shape=tuple(matrix.shape),
-    )
+    v = fields.normalize(mesh, fields.gradient(mesh, mesh.vertices[:, 2].contiguous()))[0]
+    matrix = torchflow.covariant_derivative(mesh, v).to(dtype)
+    return matrix, mesh.vertices.to(dtype), mesh.characteristic_length
 
 
 ROTATION = complex(np.exp(1j * np.pi / 4))
@@ -112,7 +60,7 @@ ROTATION = complex(np.exp(1j * np.pi / 4))
 
 def _rotated(matrix):
     """e^{iπ/4} D_v as a complex CSR: the complex case of the work–precision table."""
-    return torch.sparse_csr_tensor(
+    return unchecked_csr(
         matrix.crow_indices(), matrix.col_indices(), matrix.values().to(torch.complex128) * ROTATION, matrix.shape
     )
 
@@ -132,15 +80,6 @@ def relative_error(X, reference):
     """max_{i,c} ‖X_c(t_i) − ref_c(t_i)‖ / max_i ‖ref_c(t_i)‖ for (T, n, k) arrays."""
     difference = np.linalg.norm(np.asarray(X).astype(reference.dtype) - reference, axis=1)
     return float((difference / np.linalg.norm(reference, axis=1).max(0)).max())
-
-
-def _timed(run, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        output = run()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), output
 
 
 def method_runs(matrix, X, times, dtype, quick):
@@ -176,7 +115,7 @@ def method_runs(matrix, X, times, dtype, quick):
         options = {"ode_method": "rk4", "ode_options": {"step_size": span / steps}}
         runs.append((f"rk4 {steps} steps", torchflow_run("ode", **options)))
     if double:
-        scipy_matrix = _to_scipy(A)
+        scipy_matrix = to_scipy(A if A.dtype.is_complex else A.to(torch.float64))
 
         def scipy_run():
             result = scipy.sparse.linalg.expm_multiply(
@@ -201,7 +140,7 @@ def benchmark_case(name, dtypes, repeats, quick):
         target = rotated_reference.numpy() if dtype.is_complex else reference
         for method, run in method_runs(matrix, X, times, dtype, quick):
             try:
-                seconds, (result, products, memory) = _timed(run, repeats)
+                seconds, (result, products, memory) = median_time(run, repeats)
             except RuntimeError as failure:
                 # A solver that gives up (torchdiffeq's step-size underflow) is a result too.
                 rows.append({"mesh": label, "n": X.shape[0], "dtype": str(dtype).replace("torch.", ""), "method": method,
