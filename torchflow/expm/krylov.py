@@ -262,8 +262,8 @@ def expm_multiply_krylov(
         Bytes the basis may take: m_max is lowered to the blocks of n × k that fit
         ((m_max + 1)·n·k elements), and the steps shorten to match (several short steps
         on a small basis instead of one long one, as in KIOPS), at the same tolerance
-        and with the same error estimate. ``"auto"`` (default): an eighth of the memory
-        available when the call starts (:func:`.memory.available_memory`), at least 8
+        and with the same error estimate. ``"auto"`` (default): ``memory.AUTO_FRACTION`` (0.11) of
+        the memory available when the call starts (:func:`.memory.available_memory`), at least 8
         blocks; None: no limit. ``info.krylov_m_max`` and ``info.krylov_m_max_reason``
         say what was chosen and why.
     orth : {"auto", "full", "incomplete"}

@@ -16,8 +16,10 @@ import os
 
 import torch
 
-#: Fraction of the available memory the basis may take under ``max_memory="auto"``.
-AUTO_FRACTION = 0.125
+#: Fraction of the available memory the basis may take under ``max_memory="auto"``: at
+#: 2621442 vertices on 24 GB, 0.11 keeps the job's peak under 8 GB (0.125 gave 8.09 GB and a
+#: 13% faster exponential; benchmarks/RESULTS.md, bench_scale).
+AUTO_FRACTION = 0.11
 #: Fewest blocks a memory budget may leave (below that, steps become too short to pay).
 MIN_BLOCKS = 8
 #: Refuse a solve whose estimate exceeds this share of the memory available now: the
