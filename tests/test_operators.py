@@ -142,6 +142,24 @@ def test_covariant_derivative_equals_product_of_operators(bumpy):
     torch.testing.assert_close(dense(D), product, rtol=0, atol=1e-12)
 
 
+def _fin_mesh():
+    """Three triangles on the edge (0, 1) (non-manifold, so built unvalidated) and an unused vertex."""
+    vertices = torch.tensor(
+        [[0.0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -0.7, 0.7], [0.5, -0.6, -0.8], [9, 9, 9]], dtype=torch.float64
+    )
+    return TriMesh(vertices, torch.tensor([[0, 1, 2], [1, 0, 3], [0, 1, 4], [1, 2, 3]]), validate=False)
+
+
+@pytest.mark.parametrize(
+    "make", [lambda: meshes.grid(5, 4), _fin_mesh], ids=["boundary edges", "an edge of three faces"]
+)
+def test_covariant_derivative_equals_product_of_operators_off_closed_manifolds(make):
+    mesh = make()
+    v = random_tangent_field(mesh, seed=1)
+    product = dense(operators.face_to_vertex(mesh)) @ dense(operators.face_dot(v)) @ dense(operators.grad(mesh))
+    torch.testing.assert_close(dense(covariant_derivative(mesh, v)), product, rtol=0, atol=1e-12)
+
+
 def test_covariant_derivative_matches_scipy_construction(bumpy):
     """Assemble D_v with scipy.sparse from the formula, face by face in numpy."""
     X, F = bumpy.vertices.numpy(), bumpy.faces.numpy()
@@ -320,10 +338,24 @@ def test_covariant_derivative_pattern_is_the_canonical_one_ring_csr(make):
     build = CovariantDerivative(mesh)
     np.testing.assert_array_equal(build.crow_indices.numpy(), expected.indptr)
     np.testing.assert_array_equal(build.col_indices.numpy(), expected.indices)
-    # Every face-corner pair lands on its own (row, column) slot.
-    slot_rows = np.searchsorted(expected.indptr, build.slots.numpy(), side="right") - 1
-    np.testing.assert_array_equal(slot_rows, rows)
-    np.testing.assert_array_equal(expected.indices[build.slots.numpy()], cols)
+    # Every half-edge adds its two terms, each once, to the slot of its (row, column).
+    slot_rows = np.repeat(np.arange(mesh.n_vertices), np.diff(expected.indptr))
+    terms = build.terms.numpy()
+    n_half_edges = 3 * len(F)
+    stored = terms < 2 * n_half_edges
+    _, slot = np.nonzero(stored)
+    term = terms[stored]
+    half_edge = term % n_half_edges
+    tail = F.reshape(-1)[half_edge]
+    head = F[:, [1, 2, 0]].reshape(-1)[half_edge]
+    in_head_row = term >= n_half_edges
+    np.testing.assert_array_equal(slot_rows[slot], np.where(in_head_row, head, tail))
+    np.testing.assert_array_equal(expected.indices[slot], np.where(in_head_row, tail, head))
+    np.testing.assert_array_equal(np.sort(term), np.arange(2 * n_half_edges))
+    diagonal = build.diagonal_slots
+    np.testing.assert_array_equal(slot_rows[diagonal.slot.numpy()], diagonal.vertex.numpy())
+    np.testing.assert_array_equal(expected.indices[diagonal.slot.numpy()], diagonal.vertex.numpy())
+    np.testing.assert_array_equal(np.unique(F), diagonal.vertex.numpy())
 
 
 def test_import_leaves_the_warning_filters_alone_and_no_csr_notice_escapes():

@@ -8,14 +8,24 @@ face and averages back to the vertices with the area weights of I_FV:
     (D_v u)_p = Σ_{f ∋ p} A_f / (3 A_V(p)) ⟨v_f, Σ_b u(f_b) ∇φ_b⟩.
 
 The sparsity pattern is the 1-ring (about 7 non-zeros per row on a regular mesh),
-read off the mesh's edge table.
+read off the mesh's edge table. Each off-diagonal entry (p, q) sums the terms of the
+faces of edge pq (two on a manifold interior edge, one on the boundary), and since the
+hat gradients of a face sum to zero, each diagonal entry is minus the rest of its row:
+
+    (D_v)_pp = −Σ_{q ≠ p} (D_v)_pq,
+
+so constants are in the kernel of D_v to rounding.
 A_V D_v is the Galerkin matrix C_pq = ∫ φ_p ⟨v, ∇φ_q⟩, which is exactly skew-symmetric
 for a discretely divergence-free field such as J grad f; constants are in its kernel.
 
 :class:`CovariantDerivative` precomputes the pattern (CSR row pointers and columns),
-the map from the 9|F| face-corner pairs to their CSR slots and the geometric factors
-once per mesh, so a new D_v costs one batched dot product and one segment sum.
+for every stored entry the half-edge terms it sums, and the geometric factors once per
+mesh, so a new D_v costs one batched dot product, a gather per face of an edge and one
+segment sum per row: gathers instead of a scatter of the 9|F| face-corner pairs, which on
+the CPU costs several times as much (163842 vertices: 75 ms against about 15).
 """
+from typing import NamedTuple
+
 import torch
 
 from .._gather import gather_rows
@@ -43,7 +53,7 @@ class CovariantDerivative:
 
     def __init__(self, mesh):
         self.mesh = mesh
-        self.crow_indices, self.col_indices, self.slots = _one_ring_pattern(mesh)
+        self.crow_indices, self.col_indices, self.terms, self.diagonal_slots = _one_ring_pattern(mesh)
         self._cached_geometry = None if mesh.vertices.requires_grad else self._geometry(mesh.vertices)
 
     @classmethod
@@ -85,14 +95,39 @@ class CovariantDerivative:
         else:
             gradients, weights = self._geometry(self.mesh.vertices)
         directional = torch.einsum("fbc,fc->fb", gradients, v)
-        contributions = weights.unsqueeze(2) * directional.unsqueeze(1)
-        values = contributions.new_zeros(self.nnz).index_add(0, self.slots, contributions.reshape(-1))
+        half_edge_terms = _half_edge_terms(weights, directional)
+        off_diagonal = half_edge_terms.index_select(0, self.terms[0])
+        for face_terms in self.terms[1:]:
+            off_diagonal = off_diagonal + half_edge_terms.index_select(0, face_terms)
+        row_sums = torch.segment_reduce(off_diagonal, "sum", offsets=self.crow_indices)
+        rows = self.diagonal_slots
+        values = off_diagonal.index_add(0, rows.slot, gather_rows(row_sums, rows.vertex), alpha=-1)
         n = self.mesh.n_vertices
         return csr_tensor(self.crow_indices, self.col_indices, values, (n, n))
 
 
+def _half_edge_terms(weights, directional):
+    """(6|F| + 1,): every half-edge's entry in its tail's row, then in its head's row, then a zero.
+
+    Half-edge a of face f runs from corner a to corner a + 1; its entry in the tail's row is
+    w_a ⟨v, ∇φ_{a+1}⟩, in the head's row w_{a+1} ⟨v, ∇φ_a⟩ (``weights`` w and ``directional``
+    ⟨v, ∇φ⟩ are (|F|, 3)). Written by column slices into one buffer: a gather of the next
+    corners' columns, or products concatenated afterwards, cost 1.5–3× as much on the CPU.
+    """
+    n_half_edges = directional.numel()
+    terms = directional.new_empty(2 * n_half_edges + 1)
+    in_tail_row = terms[:n_half_edges].view_as(directional)
+    in_head_row = terms[n_half_edges:-1].view_as(directional)
+    in_tail_row[:, :2] = weights[:, :2] * directional[:, 1:]
+    in_tail_row[:, 2] = weights[:, 2] * directional[:, 0]
+    in_head_row[:, :2] = weights[:, 1:] * directional[:, :2]
+    in_head_row[:, 2] = weights[:, 0] * directional[:, 2]
+    terms[-1] = 0
+    return terms
+
+
 def _one_ring_pattern(mesh):
-    """CSR pattern of the 1-ring and the slot of each of the 9|F| face-corner pairs.
+    """CSR pattern of the 1-ring and, for each stored entry, the half-edge terms it sums.
 
     Row p holds the lower neighbours q < p, then p itself (if a face uses it), then the
     upper neighbours q > p: already in column order, so the pattern comes from the mesh's
@@ -102,8 +137,10 @@ def _one_ring_pattern(mesh):
     -------
     crow_indices : (|V| + 1,) int32 (long past 2³¹ non-zeros, as the other two)
     col_indices : (nnz,) int32, nnz = 2|E| + #referenced vertices
-    slots : (9|F|,) int32, the CSR position of pair (f, a, b) at 9f + 3a + b, i.e. of
-        row faces[f, a] and column faces[f, b]
+    terms : (k, nnz) int32, k = the most faces on one edge (2 on a manifold mesh): for
+        each stored entry the index of the half-edge term each of its edge's faces adds,
+        6|F| (a zero) where the edge has fewer faces and on the diagonal
+    diagonal : DiagonalSlots, the diagonal entries, which are minus their rows' sums
     """
     topo, faces, n = mesh.edge_topology, mesh.faces, mesh.n_vertices
     device = faces.device
@@ -115,7 +152,7 @@ def _one_ring_pattern(mesh):
     row_counts = n_lower + has_diagonal + n_upper
     crow = torch.cat([row_counts.new_zeros(1), torch.cumsum(row_counts, 0)])
     nnz = int(crow[-1])
-    # 32-bit indices halve the pattern (slots has 9|F| entries) and are what the CSR products
+    # 32-bit indices halve the pattern and are what the CSR products
     # run on anyway (expm's Operator would otherwise keep a 32-bit copy of its own).
     index_dtype = torch.int32 if nnz < 2**31 else torch.long
     row_start = crow[:-1]
@@ -136,20 +173,32 @@ def _one_ring_pattern(mesh):
     referenced = has_diagonal.nonzero().flatten()
     col.index_copy_(0, gather_rows(diagonal_slot, referenced), referenced.to(index_dtype))
 
-    # Half-edge a -> a+1 of face f lies on edge face_edges[f, a], forward when faces[f, a] is the lower end.
-    up = gather_rows(upper_slot.to(index_dtype), topo.face_edges)
-    down = gather_rows(lower_slot.to(index_dtype), topo.face_edges)
-    diagonal = gather_rows(diagonal_slot.to(index_dtype), faces)
-    # Pair (a, b) at 3a + b: (a, a) diagonal, (a, a+1) along half-edge a, (a+1, a) against it.
-    # Written column by column into the (|F|, 9) table: a stack of the nine columns, then a
-    # conversion to 32 bits, would copy all 9|F| entries twice more.
-    slots = torch.empty((faces.shape[0], 9), dtype=index_dtype, device=device)
-    slots[:, 0::4] = diagonal
-    forward = topo.halfedge_forward
-    for a, (along, against) in enumerate(((1, 3), (5, 7), (6, 2))):
-        torch.where(forward[:, a], up[:, a], down[:, a], out=slots[:, along])
-        torch.where(forward[:, a], down[:, a], up[:, a], out=slots[:, against])
-    return crow.to(index_dtype), col, slots.reshape(-1)
+    # Each off-diagonal slot sums one term per face of its edge (see CovariantDerivative.__call__
+    # for the layout of the terms: tail-row terms at h, head-row terms at 3|F| + h, zero at 6|F|).
+    n_half_edges = 3 * faces.shape[0]
+    zero = 2 * n_half_edges
+    term_dtype = index_dtype if zero < 2**31 else torch.long
+    faces_per_edge = int(topo.edge_face_count.max()) if topo.n_edges else 1
+    terms = torch.full((faces_per_edge, nnz), zero, dtype=term_dtype, device=device)
+    forward = topo.halfedge_forward.reshape(-1)
+    for k in range(faces_per_edge):
+        present = topo.edge_face_count > k
+        half_edge = gather_rows(topo.halfedges_by_edge, (topo.edge_start + k).clamp_max(n_half_edges - 1))
+        # A half-edge that runs lower -> upper has its tail in row `lower`: the upper slot's term.
+        runs_up = gather_rows(forward, half_edge)
+        tail_term = torch.where(present, half_edge, zero)
+        head_term = torch.where(present, half_edge + n_half_edges, zero)
+        terms[k].index_copy_(0, upper_slot, torch.where(runs_up, tail_term, head_term).to(term_dtype))
+        terms[k].index_copy_(0, lower_slot, torch.where(runs_up, head_term, tail_term).to(term_dtype))
+    diagonal = DiagonalSlots(slot=gather_rows(diagonal_slot, referenced), vertex=referenced)
+    return crow.to(index_dtype), col, terms, diagonal
+
+
+class DiagonalSlots(NamedTuple):
+    """The CSR positions ``slot`` (r,) of the diagonal entries of the ``vertex`` (r,) rows that have one."""
+
+    slot: torch.Tensor
+    vertex: torch.Tensor
 
 
 def covariant_derivative(mesh, v, *, strict=False):
