@@ -18,6 +18,7 @@ from typing import List, Optional
 
 import torch
 
+from .. import _pages
 from .linear_operator import Operator
 
 SUPPORTED_DTYPES = (torch.float32, torch.float64, torch.complex64, torch.complex128)
@@ -61,7 +62,7 @@ class Problem:
         """
         shape = (len(self.times),) + tuple(self.B.shape)
         if self.out is None:
-            result = torch.empty(shape, dtype=self.B.dtype, device=self.B.device)
+            result = _pages.empty(shape, dtype=self.B.dtype, device=self.B.device)
         else:
             result = self.out.view(shape)
         for i in self.zero_indices:
