@@ -275,3 +275,28 @@ def test_rocker_arm_and_camelhead_genus():
     vertices, faces = load_raw_mesh("camelhead.off")
     report = mesh_report(vertices, faces)
     assert (report.euler_characteristic, report.n_boundary_loops, report.n_boundary_edges, report.genus) == (1, 1, 56, 0)
+
+
+def test_fold_overs_are_every_folded_neighbour_pair_once():
+    """The fold-over pairs of a crumpled sphere against pairs found edge by edge in plain Python."""
+    from torchflow import meshes, topology
+    from torchflow.validation import _fold_overs
+
+    sphere = meshes.icosphere(2)
+    generator = torch.Generator().manual_seed(4)
+    vertices = sphere.vertices + 0.3 * torch.randn(sphere.vertices.shape, generator=generator, dtype=torch.float64)
+    faces = sphere.faces
+    cross = torch.linalg.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    normals = cross / torch.linalg.vector_norm(cross, dim=1, keepdim=True)
+    faces_of_edge = {}
+    for f, face in enumerate(faces.tolist()):
+        for a in range(3):
+            faces_of_edge.setdefault(frozenset((face[a], face[(a + 1) % 3])), []).append(f)
+    expected = {
+        (f, g): float(normals[f] @ normals[g]) for f, g in faces_of_edge.values() if float(normals[f] @ normals[g]) < -0.5
+    }
+    pairs, cosines = _fold_overs(normals, topology.edge_topology(faces), -0.5)
+    found = dict(zip(map(tuple, pairs.tolist()), cosines.tolist()))
+    assert len(expected) > 3 and len(found) == len(pairs)
+    assert found.keys() == expected.keys()
+    assert all(abs(found[pair] - expected[pair]) < 1e-12 for pair in expected)

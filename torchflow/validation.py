@@ -127,10 +127,12 @@ def _bbox_diag(vertices: torch.Tensor, faces: torch.Tensor) -> float:
     """Bounding-box diagonal of the referenced vertices with finite positions."""
     referenced = torch.bincount(faces.reshape(-1), minlength=vertices.shape[0]) > 0
     points = vertices.detach().double()
-    points = points[referenced & torch.isfinite(points).all(dim=1)]
-    if len(points) == 0:
+    counted = (referenced & torch.isfinite(points).all(dim=1)).unsqueeze(1)
+    # Masked in place of a compaction (a copy of the points): the others are ±inf, never extremes.
+    extent = torch.where(counted, points, -math.inf).amax(0) - torch.where(counted, points, math.inf).amin(0)
+    if not bool(torch.isfinite(extent).all()):
         return float("nan")
-    return float(torch.linalg.vector_norm(points.max(dim=0).values - points.min(dim=0).values))
+    return float(torch.linalg.vector_norm(extent))
 
 
 def _face_cross(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
@@ -151,13 +153,21 @@ def _unit_normals(face_cross: torch.Tensor, areas: torch.Tensor) -> torch.Tensor
     return face_cross / (2.0 * areas).unsqueeze(1)
 
 
-def _fold_overs(normals: torch.Tensor, adjacency: torch.Tensor, fold_cos: float) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Neighbouring face pairs (K, 2) whose unit normals have cosine < fold_cos, and those cosines."""
+def _fold_overs(normals: torch.Tensor, topo: topology.EdgeTopology, fold_cos: float) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Neighbouring face pairs (K, 2) whose unit normals have cosine < fold_cos, and those cosines.
+
+    Across each half-edge to its twin (edges with exactly two faces), each pair once, lower
+    face first, in face order. Each face's normal meets its three neighbours' in place: one
+    gather of the neighbours instead of two of the pairs' faces (half the random reads).
+    """
+    twin = topo.halfedge_twin
     # Zero-area faces have NaN normals, and NaN < fold_cos is false: they never count as
     # folds (they are reported as degenerate instead).
-    cosines = dot_rows(*gather_rows(normals, adjacency).unbind(1))
-    folded = cosines < fold_cos
-    return adjacency[folded], cosines[folded]
+    cosines = dot_rows(normals.unsqueeze(1), gather_rows(normals, twin.clamp_min(0) // 3))
+    face, corner = (cosines < fold_cos).logical_and_(twin >= 0).nonzero().unbind(1)
+    half_edge, other = 3 * face + corner, twin[face, corner]
+    once = half_edge < other
+    return torch.stack([face[once], other[once] // 3], dim=1), cosines[face[once], corner[once]]
 
 
 def _edge_faces(topo: topology.EdgeTopology, edge_ids: torch.Tensor) -> List[List[int]]:
@@ -360,7 +370,7 @@ def checked_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.
     _raise_if_any([problem for problem in problems if problem])
 
     normals = _unit_normals(face_cross, areas)
-    pairs, cosines = _fold_overs(normals, topology.face_adjacency(faces, topology=topo), fold_cos)
+    pairs, cosines = _fold_overs(normals, topo, fold_cos)
     cautions = [
         caution
         for caution in (
@@ -644,7 +654,7 @@ def mesh_report(vertices, faces, *, fold_cos: float = -0.9) -> MeshReport:
     n_nonmanifold_edges = len(topology.nonmanifold_edges(proper, topology=topo))
     n_nonmanifold_vertices = len(topology.nonmanifold_vertices(proper, n_vertices, topology=topo))
     n_inconsistent = len(topology.inconsistent_edges(proper, topology=topo))
-    folds, _ = _fold_overs(_unit_normals(face_cross, areas)[~repeated], topology.face_adjacency(proper, topology=topo), fold_cos)
+    folds, _ = _fold_overs(_unit_normals(face_cross, areas)[~repeated], topo, fold_cos)
 
     genus = None
     if not (n_nonmanifold_edges or n_nonmanifold_vertices or n_inconsistent or bool(repeated.any())):
