@@ -55,7 +55,7 @@ def test_a_validated_mesh_keeps_the_geometry_its_validation_computed():
 
     bumpy = bumpy_sphere(2)
     validated = TriMesh(bumpy.vertices, bumpy.faces)
-    assert {"_face_cross", "face_areas", "face_normals"} <= set(validated.cache.names())
+    assert {"_face_cross", "face_areas", "face_normals", "hat_gradients"} <= set(validated.cache.names())
     # An independent computation: corners by advanced indexing, the cross product written out.
     corners = bumpy.vertices[bumpy.faces]
     a, b = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
@@ -76,7 +76,8 @@ def test_geometry_is_not_handed_over_where_it_would_differ_from_the_meshs_own(ca
     bumpy = bumpy_sphere(2)
     vertices = bumpy.vertices.float() if case == "float32" else bumpy.vertices.clone().requires_grad_()
     mesh = TriMesh(vertices, bumpy.faces)
-    assert "_face_cross" not in mesh.cache and mesh.face_normals.dtype == vertices.dtype
+    assert "_face_cross" not in mesh.cache and "hat_gradients" not in mesh.cache
+    assert mesh.face_normals.dtype == vertices.dtype
     if case == "requires_grad":
         mesh.face_areas.sum().backward()
         assert vertices.grad is not None and bool(vertices.grad.abs().sum() > 0)

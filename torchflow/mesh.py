@@ -122,13 +122,17 @@ class TriMesh:
         if validate:
             # The edge table validation builds is the one the mesh keeps (see edge_topology),
             # and so is its float64 face geometry where it is the mesh's own (same positions,
-            # same formulas; not where autograd must reach the positions through it).
+            # same formulas; not where autograd must reach the positions through it), the hat
+            # gradients included: from the corners validation gathered, not a second gather.
             topo, geometry = checked_mesh(self.vertices, self.faces)
             self.cache.put("edge_topology", topo)
             if self.vertices.dtype == torch.float64 and not self.vertices.requires_grad:
+                from .operators.gradient import hat_gradients_from_edges
+
                 self.cache.put("_face_cross", geometry.cross)
                 self.cache.put("face_areas", geometry.areas)
                 self.cache.put("face_normals", geometry.normals)
+                self.cache.put("hat_gradients", hat_gradients_from_edges(geometry.from_last, geometry.to_second, geometry.cross))
 
     # ------------------------------------------------------------------ construction
     @classmethod

@@ -135,10 +135,12 @@ def _bbox_diag(vertices: torch.Tensor, faces: torch.Tensor) -> float:
     return float(torch.linalg.vector_norm(extent))
 
 
-def _face_cross(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(F, 3) float64: (x1 - x0) x (x2 - x0); its norm is twice the face area."""
-    corners = vertices.detach().double().index_select(0, faces.reshape(-1)).view(-1, 3, 3)
-    return torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=1)
+def _face_vectors(vertices: torch.Tensor, faces: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(F, 3) float64 each: the edges x0 − x2 and x1 − x0, and their cross product
+    (x1 − x0) × (x2 − x0), whose norm is twice the face area."""
+    x0, x1, x2 = vertices.detach().double().index_select(0, faces.reshape(-1)).view(-1, 3, 3).unbind(1)
+    from_last, to_second = x0 - x2, x1 - x0
+    return from_last, to_second, torch.linalg.cross(to_second, -from_last, dim=1)
 
 
 def _zero_area_mask(face_cross: torch.Tensor, repeated: torch.Tensor, bbox_diag: float) -> Tuple[torch.Tensor, float, torch.Tensor]:
@@ -269,11 +271,15 @@ class FaceGeometry:
     cross : (F, 3) float64, (x1 - x0) x (x2 - x0)
     areas : (F,) float64, |cross| / 2
     normals : (F, 3) float64, cross / |cross|
+    from_last, to_second : (F, 3) float64, the edges x0 - x2 and x1 - x0 (for the hat
+        gradients, :func:`torchflow.operators.gradient.hat_gradients_from_edges`)
     """
 
     cross: torch.Tensor
     areas: torch.Tensor
     normals: torch.Tensor
+    from_last: torch.Tensor
+    to_second: torch.Tensor
 
 
 def check_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.9) -> topology.EdgeTopology:
@@ -347,7 +353,7 @@ def checked_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.
         )
     _raise_if_any(problems)
 
-    face_cross = _face_cross(vertices, faces)
+    from_last, to_second, face_cross = _face_vectors(vertices, faces)
     bbox_diag = _bbox_diag(vertices, faces)
     range_problem = _dtype_range_problem(vertices.dtype, faces, face_cross, vertices, bbox_diag)
     _raise_if_any([range_problem] if range_problem else [])
@@ -385,7 +391,7 @@ def checked_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.
         _raise_if_any(cautions)
     for caution in cautions:
         warnings.warn(caution, MeshWarning, stacklevel=stacklevel)
-    return topo, FaceGeometry(face_cross, areas, normals)
+    return topo, FaceGeometry(face_cross, areas, normals, from_last, to_second)
 
 
 @dataclass
@@ -509,7 +515,7 @@ def repair_mesh(
     merged = (representative != vertex_ids).nonzero().flatten()
 
     repeated = _repeated_index_mask(faces)
-    zero_area, _, _ = _zero_area_mask(_face_cross(vertices, faces), repeated, _bbox_diag(vertices, faces))
+    zero_area, _, _ = _zero_area_mask(_face_vectors(vertices, faces)[2], repeated, _bbox_diag(vertices, faces))
     keep_face = ~(repeated | zero_area) if drop_degenerate else torch.ones_like(repeated)
     face_map = torch.full((n_faces,), -1, dtype=torch.long, device=faces.device)
     face_map[keep_face] = torch.arange(int(keep_face.sum()), device=faces.device)
@@ -642,7 +648,7 @@ def mesh_report(vertices, faces, *, fold_cos: float = -0.9) -> MeshReport:
     n_vertices = vertices.shape[0]
     _raise_if_out_of_range(faces, n_vertices)
     repeated = _repeated_index_mask(faces)
-    face_cross = _face_cross(vertices, faces)
+    face_cross = _face_vectors(vertices, faces)[2]
     bbox_diag = _bbox_diag(vertices, faces)
     zero_area, _, areas = _zero_area_mask(face_cross, repeated, bbox_diag)
 

@@ -45,7 +45,14 @@ def hat_gradients(vertices, faces, *, face_cross=None):
         c for each face where it is known already (``TriMesh._face_cross``).
     """
     x0, x1, x2 = gather_rows(vertices, faces).unbind(1)
-    e1, e2 = x0 - x2, x1 - x0
+    return hat_gradients_from_edges(x0 - x2, x1 - x0, face_cross)
+
+
+def hat_gradients_from_edges(e1, e2, face_cross=None):
+    """:func:`hat_gradients` from the edges e1 = x0 − x2 and e2 = x1 − x0 of each face, (|F|, 3) each.
+
+    For callers that hold them already (mesh validation gathers the corners once).
+    """
     cross = torch.linalg.cross(e2, -e1) if face_cross is None else face_cross
     w = cross / torch.linalg.vector_norm(cross, dim=1, keepdim=True).square()
     g1, g2 = torch.linalg.cross(w, e1), torch.linalg.cross(w, e2)
