@@ -28,8 +28,11 @@ def check_face_field(mesh, v, *, name="v", finite=True):
         raise TypeError(f"{name} has dtype {v.dtype} but the mesh is {mesh.dtype}; convert one of them (mesh.to(dtype=...))")
     if v.device != mesh.device:
         raise ValueError(f"{name} is on {v.device} but the mesh is on {mesh.device}")
-    if not finite:
-        return
+    if finite:
+        _check_finite(v, name)
+
+
+def _check_finite(v, name):
     finite_faces = torch.isfinite(v).all(dim=1)
     if not bool(finite_faces.all()):
         bad = torch.nonzero(~finite_faces).flatten()
@@ -38,17 +41,32 @@ def check_face_field(mesh, v, *, name="v", finite=True):
 
 def tangent_defect(mesh, v):
     """(|F|,): |⟨v_f, N_f⟩| / |v_f| (0 where v_f = 0)."""
-    normal = dot_rows(v, mesh.face_normals).abs()
-    return normal / torch.linalg.vector_norm(v, dim=1).clamp_min(torch.finfo(v.dtype).tiny)
+    return _tangent_defect(mesh, v)[0]
 
 
-def check_tangent(mesh, v, *, strict=False, name="v"):
+def _tangent_defect(mesh, v):
+    norms = torch.linalg.vector_norm(v, dim=1)
+    return dot_rows(v, mesh.face_normals).abs_().div_(norms.clamp_min(torch.finfo(v.dtype).tiny)), norms
+
+
+def check_tangent(mesh, v, *, strict=False, name="v", finite=False):
     """Warn (or raise with ``strict=True``) when ``v`` is not tangent to the faces.
 
-    Returns the number of non-tangent faces.
+    With ``finite``, first raise :func:`check_face_field`'s error on NaN or inf, from the
+    same pass over ``v`` (one host sync where all is well). Returns the number of
+    non-tangent faces.
     """
-    defect = tangent_defect(mesh, v.detach())
+    v = v.detach()
+    defect, norms = _tangent_defect(mesh, v)
     tolerance = _TANGENT_TOLERANCE[v.dtype]
+    # NaN defects (from NaN or inf in v) are not within the tolerance either.
+    within = defect <= tolerance
+    if finite:
+        within.logical_and_(torch.isfinite(norms))
+    if bool(within.all()):
+        return 0
+    if finite:
+        _check_finite(v, name)
     off = defect > tolerance
     n_off = int(off.sum())
     if n_off:
@@ -66,8 +84,6 @@ def check_tangent(mesh, v, *, strict=False, name="v"):
             stacklevel=3,
         )
     return n_off
-
-
 
 
 def check_vertex_function(mesh, f, *, name="f"):

@@ -9,7 +9,7 @@ import math
 
 import torch
 
-from .._gather import gather_rows
+from .._gather import dot_rows, gather_rows
 from ..field_checks import check_face_field, check_vertex_function
 from ..operators import hat_gradients
 from .ops import face_gradient, mean_norm, tangential
@@ -101,9 +101,15 @@ def _refuse_rounding_noise(mesh, v, weights, beta, reference):
         raise ValueError("cannot normalize v: it has NaN or inf values")
     if beta == 0:
         raise ValueError("cannot normalize a zero field (its mean norm is 0)")
-    tangential = float((norm(mesh, project(mesh, v.detach())) * weights.detach()).sum() / weights.detach().sum())
     size = max(beta, 0.0 if reference is None else float(reference))
     noise = ROUNDING_FACTOR * torch.finfo(v.dtype).eps * size
+    v, weights = v.detach(), weights.detach()
+    # |v_t| ≥ |v| − |⟨v, N⟩| per face: a mean normal part below β − noise settles it with one
+    # dot product per face; the projected field is formed only where it does not.
+    normal = float((dot_rows(v, mesh.face_normals).abs_() * weights).sum() / weights.sum())
+    if beta - normal > noise:
+        return
+    tangential = float((norm(mesh, project(mesh, v)) * weights).sum() / weights.sum())
     if not tangential > noise:
         raise ValueError(
             f"cannot normalize v: its tangential part (mean norm {tangential:.3g}) is below rounding "

@@ -83,11 +83,12 @@ class CovariantDerivative:
             Positions to use instead of the mesh's (same connectivity), e.g. ones that
             require grad.
         check : bool, default True
-            Validate ``v`` (shape, dtype, finiteness, tangency). Costs two host syncs.
+            Validate ``v`` (shape, dtype, finiteness, tangency). Costs one host sync.
         """
         if check:
-            check_face_field(self.mesh, v)
-            check_tangent(self.mesh if vertices is None else self.mesh.with_vertices(vertices), v, strict=strict)
+            check_face_field(self.mesh, v, finite=False)
+            mesh = self.mesh if vertices is None else self.mesh.with_vertices(vertices)
+            check_tangent(mesh, v, strict=strict, finite=True)
         if vertices is not None:
             gradients, weights = self._geometry(vertices)
         elif self._cached_geometry is not None:
