@@ -180,17 +180,27 @@ def _one_ring_pattern(mesh):
     zero = 2 * n_half_edges
     term_dtype = index_dtype if zero < 2**31 else torch.long
     faces_per_edge = int(topo.edge_face_count.max()) if topo.n_edges else 1
-    terms = torch.full((faces_per_edge, nnz), zero, dtype=term_dtype, device=device)
     forward = topo.halfedge_forward.reshape(-1)
+    in_upper_slot, in_lower_slot = [], []
     for k in range(faces_per_edge):
-        present = topo.edge_face_count > k
-        half_edge = gather_rows(topo.halfedges_by_edge, (topo.edge_start + k).clamp_max(n_half_edges - 1))
+        # Every edge has a first face; a k-th one only where it has that many.
+        position = topo.edge_start + k
+        if k:
+            position.clamp_max_(n_half_edges - 1)
+        half_edge = gather_rows(topo.halfedges_by_edge, position)
         # A half-edge that runs lower -> upper has its tail in row `lower`: the upper slot's term.
         runs_up = gather_rows(forward, half_edge)
-        tail_term = torch.where(present, half_edge, zero)
-        head_term = torch.where(present, half_edge + n_half_edges, zero)
-        terms[k].index_copy_(0, upper_slot, torch.where(runs_up, tail_term, head_term).to(term_dtype))
-        terms[k].index_copy_(0, lower_slot, torch.where(runs_up, head_term, tail_term).to(term_dtype))
+        tail_term, head_term = half_edge, half_edge + n_half_edges
+        if k:
+            absent = topo.edge_face_count <= k
+            tail_term.masked_fill_(absent, zero)
+            head_term.masked_fill_(absent, zero)
+        in_upper_slot.append(torch.where(runs_up, tail_term, head_term))
+        in_lower_slot.append(torch.where(runs_up, head_term, tail_term))
+    terms = torch.full((faces_per_edge, nnz), zero, dtype=term_dtype, device=device)
+    # One scatter for all layers and both slots of every edge.
+    terms.index_copy_(1, torch.cat([upper_slot, lower_slot]),
+                      torch.cat([torch.stack(in_upper_slot), torch.stack(in_lower_slot)], dim=1).to(term_dtype))
     diagonal = DiagonalSlots(slot=gather_rows(diagonal_slot, referenced), vertex=referenced)
     return crow.to(index_dtype), col, terms, diagonal
 
