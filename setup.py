@@ -30,5 +30,5 @@ setup(
         "exact": ["tvb-gdist>=2.1"],
         "dev": VIZ + ["pytest>=7", "tvb-gdist>=2.1"],
     },
-    entry_points={"console_scripts": ["torchflow=torchflow.cli:main"]},
+    entry_points={"console_scripts": ["torchflow=torchflow.cli:entry"]},
 )

@@ -1,4 +1,6 @@
 """The command line end to end on small meshes: exit codes, files written, error lines."""
+import os
+
 import numpy as np
 import pytest
 
@@ -133,3 +135,43 @@ def test_the_memory_limit_shrinks_the_basis_instead_of_refusing(tmp_path, capsys
                  "--out", "", "--quiet"]) == 0
     summary = capsys.readouterr().out
     assert "escaped flowlines: 0" in summary and "Krylov basis of at most" in summary
+
+
+@pytest.mark.parametrize("given, expected", [(None, "1"), ("0", "0")])
+def test_the_program_turns_on_huge_page_allocation_unless_the_environment_says(monkeypatch, given, expected):
+    import torchflow.cli as cli
+
+    if given is None:
+        monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
+    else:
+        monkeypatch.setenv("THP_MEM_ALLOC_ENABLE", given)
+    monkeypatch.setattr(cli, "main", lambda: 0)
+    with pytest.raises(SystemExit):
+        cli.entry()
+    assert os.environ["THP_MEM_ALLOC_ENABLE"] == expected
+
+
+def test_importing_torchflow_allocates_nothing_before_the_program_can_set_the_allocator():
+    """torch reads THP_MEM_ALLOC_ENABLE at its first CPU allocation: none may happen at import."""
+    import subprocess
+    import sys
+
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled") as mode:
+            offered = "[never]" not in mode.read()
+    except OSError:
+        offered = False
+    if not offered:
+        pytest.skip("no transparent huge pages on this system")
+    script = (
+        "import os, resource\n"
+        "import torchflow, torchflow.cli\n"
+        "os.environ['THP_MEM_ALLOC_ENABLE'] = '1'\n"
+        "import torch\n"
+        "before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "torch.empty(64 << 17, dtype=torch.float64).fill_(1)\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)\n"
+    )
+    faults = int(subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout)
+    # 64 MiB on 4 KiB pages is 16384 faults; on huge pages a few hundred.
+    assert faults < 4096, faults

@@ -7,6 +7,13 @@ line on stderr and exits with status 2 (no traceback); all of these are checked 
 the mesh is loaded where they can be. When every flowline escaped (NaN or beyond the
 field's speed bound) nothing is written and the status is 1. Files are written under a
 temporary name in their folder and renamed into place, so a failure leaves none behind.
+
+The ``torchflow`` program (:func:`entry`, not :func:`main`, which tests and scripts may call
+in their own process) turns on PyTorch's transparent-huge-page allocation
+(``THP_MEM_ALLOC_ENABLE=1``) unless the environment sets it: at millions of vertices every
+large temporary of the setup and every sparse product's buffer is a fresh allocation, and
+their 4 KiB page faults cost as much as the work (2621442 vertices: see the README's
+"Large meshes").
 """
 import argparse
 import contextlib
@@ -433,5 +440,12 @@ def main(argv=None):
     return 2
 
 
-if __name__ == "__main__":
+def entry():
+    """The ``torchflow`` program: :func:`main` with huge-page allocation on (see the module notes)."""
+    # Read by torch at its first CPU allocation, which no import before this one makes.
+    os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()
