@@ -14,6 +14,7 @@ of a subsample of the flowlines) and saving (``Flowlines.save`` to .npz). scipy'
     python benchmarks/bench_scale.py                                   # all sizes, 3 repeats
     python benchmarks/bench_scale.py --sizes 10242 40962 --repeats 1   # quick
     python benchmarks/bench_scale.py --threads 1 --clock cpu           # on a machine others load too
+    THP_MEM_ALLOC_ENABLE=1 python benchmarks/bench_scale.py            # torch's huge-page allocation, as the CLI
 """
 import argparse
 import json
@@ -175,7 +176,8 @@ def main(argv=None):
                                  "scipy / new field", "products (first, again)", "basis", "peak RSS, whole job (GB)", "peak RSS, all stages (GB)"]
     lines = [
         f"{date.today()}, torch {torch.__version__}, {args.threads or torch.get_num_threads()} threads, {platform.machine()}, "
-        f"float64, {args.clock} clock, median of {args.repeats} fresh processes, load average "
+        f"float64, {args.clock} clock, THP_MEM_ALLOC_ENABLE={os.environ.get('THP_MEM_ALLOC_ENABLE', 'unset')}, "
+        f"median of {args.repeats} fresh processes, load average "
         f"{load_before:.1f} before and {os.getloadavg()[0]:.1f} after; plot: {png.name}",
         "",
         "| " + " | ".join(header) + " |",
