@@ -212,3 +212,18 @@ def test_every_file_reads_as_line_by_line_whichever_reader_takes_it(tmp_path, na
     (vertices, faces), (expected_vertices, expected_faces) = read(path), lines(path)
     assert np.array_equal(vertices, expected_vertices) and np.array_equal(faces, expected_faces)
     assert faces.dtype == np.int64 and vertices.dtype == np.float64
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("layout", ["csr", "dense"])
+def test_products_in_place_are_bitwise_torch_mm_whatever_out_held(dtype, layout):
+    from torchflow import covariant_derivative
+    from torchflow.sparse import mm_into
+
+    bumpy = bumpy_sphere(2)
+    D = covariant_derivative(bumpy, random_tangent_field(bumpy)).to(dtype)
+    matrix = D if layout == "csr" else D.to_dense()
+    X = torch.randn(bumpy.n_vertices, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64).to(dtype)
+    out = torch.full_like(X, float("nan"))
+    assert mm_into(matrix, X, out) is out
+    assert torch.equal(out, torch.mm(matrix, X))

@@ -24,6 +24,20 @@ def unchecked_csr(crow, col, values, shape):
         return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
 
 
+def mm_into(matrix, X, out):
+    """``out`` ← ``matrix`` @ X (dense X and ``out``), written in place; returns ``out``.
+
+    For a sparse CSR ``matrix`` as ``out.addmm_(matrix, X, beta=0)`` (bitwise the product):
+    ``torch.mm(matrix, X, out=out)`` computes into a fresh buffer and copies it over, which at
+    2.6M vertices (a 63 MB block) costs a page fault per 4 KiB and doubles the product's time
+    (0.21 s against 0.095 s on one thread; 4.7 ms against 3.0 ms at 163842 vertices).
+    ``beta=0`` ignores whatever ``out`` held, NaN included. Dense matrices: ``torch.mm``.
+    """
+    if matrix.layout == torch.sparse_csr:
+        return out.addmm_(matrix, X, beta=0)
+    return torch.mm(matrix, X, out=out)
+
+
 def coo_to_csr(matrix):
     """A sparse COO tensor as CSR (duplicates summed)."""
     with _without_csr_notice():

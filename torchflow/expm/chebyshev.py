@@ -22,7 +22,7 @@ import numpy as np
 import scipy.special
 import torch
 
-from ..sparse import csr_rows
+from ..sparse import csr_rows, mm_into
 from . import workspace
 
 CROUZEIX = 1 + math.sqrt(2)
@@ -303,7 +303,7 @@ def _advance(A, current, previous, out, center, scale, sign):
     """out = Q_{j+1} = 2 M Q_j + σ Q_{j−1} (Q_1 = M Q_0 when ``previous`` is None), M = (A − cI)·scale."""
     factor = scale if previous is None else 2 * scale
     if previous is None:
-        torch.mm(A, current, out=out)
+        mm_into(A, current, out)
         out.mul_(factor)
     else:
         torch.addmm(previous, A, current, beta=sign, alpha=factor, out=out)

@@ -6,7 +6,7 @@ ones (:class:`SplitComplexCSR`), the faster forms on the CPU.
 """
 import torch
 
-from ..sparse import coo_to_csr, csr_rows, csr_tensor, unchecked_csr
+from ..sparse import coo_to_csr, csr_rows, csr_tensor, mm_into, unchecked_csr
 
 
 class Operator:
@@ -108,7 +108,7 @@ class Operator:
         self.matvecs += 1
         if isinstance(self.product_matrix, SplitComplexCSR):
             return self.product_matrix.mm(X, out=out)
-        return torch.mm(self.product_matrix, X, out=out)
+        return mm_into(self.product_matrix, X, out)
 
     def values(self):
         """The stored entries (for finiteness checks), or None for a matrix-free operator."""
@@ -201,7 +201,7 @@ class SplitComplexCSR:
         if not self.parts:
             return out.zero_()
         (first, factor), rest = self.parts[0], self.parts[1:]
-        torch.mm(first, flat, out=target)
+        mm_into(first, flat, target)
         if factor != 1:
             out.mul_(factor)
         for part, factor in rest:
