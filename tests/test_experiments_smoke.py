@@ -22,6 +22,9 @@ CASES = {
     "locality": (["--vertices", "3", "--k", "5"], ["locality.png", "locality_extent.png"], ["bunny.obj"], ["gdist"]),
     "geodesic_comparison": (["--vertices", "3"], [], ["bunny.obj"], ["gdist", "potpourri3d"]),
     "locality_pictures": (["--flowlines", "2", "--k", "5"], ["locality_bunny_0.png"], ["bunny.obj"], ["gdist"]),
+    "locality_causes": (["--vertices", "4", "--k", "5", "--top", "2"], [], ["bunny.obj"], ["gdist"]),
+    "tracing_picture": (["--seeds", "20", "--k", "5", "--zoom", "0.1"], ["tracing_picture.png"], ["teddy.off"], []),
+    "irregular_mesh": (["--subdivisions", "2", "--k", "5"], ["irregular_mesh.png"], [], []),
     "singularities": (["--cells", "8"], ["singularities.png", "singularity_saddle.png"], [], []),
     "timings": (["--levels", "2", "3"], ["timings.png"], ["bunny.obj", "spot.obj"], []),
 }
@@ -74,3 +77,55 @@ def test_locality_batches_are_far_apart_in_space():
         gaps = torch.cdist(points[group], points[group])
         assert (gaps[~torch.eye(len(group), dtype=torch.bool)] >= 1.0).all()
     assert groups[0] == [0, 2, 3]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("gdist") is None, reason="needs the optional package gdist")
+def test_locality_errors_in_units_of_r_M_do_not_depend_on_the_mesh_scale():
+    """Theorem 4.1 with the experiment's normalizations: scaling the mesh scales the flowlines."""
+    import numpy as np
+
+    locality = load("locality")
+    sphere = meshes.icosphere(3)
+    # A bumpy sphere: on a symmetric mesh eigenvalues are multiple and an eigenvector's largest
+    # entries tie, so the eigenvectors (and their signs, hence the fields) follow rounding.
+    bumps = 1 + 0.1 * torch.rand(sphere.n_vertices, 1, generator=torch.Generator().manual_seed(0), dtype=sphere.dtype)
+    bumpy = sphere.with_vertices(sphere.vertices * bumps)
+    centres = torch.tensor([0, 400])
+    results = []
+    for scale in (1.0, 3.0):
+        mesh = bumpy.with_vertices(scale * bumpy.vertices)
+        results.append(locality.locality_errors(mesh, centres, 5, np.random.default_rng(1), "exact"))
+    (errors, reach, *_), (scaled_errors, scaled_reach, *_) = results
+    assert (errors > 1e-12).all()
+    assert torch.allclose(scaled_errors, errors, rtol=1e-6, atol=1e-12)
+    assert torch.allclose(scaled_reach, reach, rtol=1e-6)
+
+
+def test_locality_fields_agreeing_further_out_change_no_draw():
+    """agree = d is the experiment itself; a wider agreement keeps the centres' v_in (same speeds)."""
+    import numpy as np
+
+    locality = load("locality")
+    sphere = meshes.icosphere(3)
+    centres = torch.tensor([0, 400])
+    plain = locality.locality_errors(sphere, centres, 5, np.random.default_rng(1), "exact")
+    same = locality.locality_errors(sphere, centres, 5, np.random.default_rng(1), "exact", agree=locality.RADIUS)
+    wide = locality.locality_errors(sphere, centres, 5, np.random.default_rng(1), "exact", agree=locality.REACH)
+    assert torch.equal(plain[0], same[0])
+    assert torch.equal(plain[5], wide[5])
+    assert not torch.equal(plain[0], wide[0])
+
+
+def test_squeezed_sphere_keeps_the_sphere_and_grades_the_edges():
+    irregular = load("irregular_mesh")
+    sphere = meshes.icosphere(3)
+    assert torch.allclose(irregular.squeezed_sphere(3, 1.0).vertices, sphere.vertices, atol=1e-12)
+    squeezed = irregular.squeezed_sphere(3, 3.0)
+    assert torch.allclose(squeezed.vertices.norm(dim=1), torch.ones(sphere.n_vertices, dtype=sphere.dtype))
+    z = squeezed.vertices[squeezed.faces].mean(1)[:, 2]
+    corners = squeezed.vertices[squeezed.faces]
+    edge = (corners - corners.roll(1, dims=1)).norm(dim=2).mean(1)
+    # The conformal factor 2 s / (1 + z + s² (1 − z)) (from the south pole's projection) is 1/s at
+    # the north pole and s at the south: the edges shrink by about s² from south to north.
+    north, south = edge[z > 0.9].mean(), edge[z < -0.9].mean()
+    assert 6.0 < float(south / north) < 12.0

@@ -17,6 +17,7 @@ mesh, distance interpolated in its face); a centre is *near the edge* when its e
 within 0.05 r_M of d: there the two v_out reach the flowline.
 
     python benchmarks/experiments/locality.py            # 6 meshes (bunny also subdivided), 200 vertices, 3 seeds
+    python benchmarks/experiments/locality.py --meshes teddy-sub1 --seeds 1   # the teddy once subdivided
     python benchmarks/experiments/locality.py --quick    # bunny, 10 vertices, k = 20, one seed
 """
 import sys
@@ -44,8 +45,8 @@ THESIS = {"hands": 6.8e-3, "bunny": 1.05e-3, "cat": 7.8e-4, "frog": 3.2e-3, "ted
 THESIS_VERTICES = {"hands": 3978, "bunny": 6358, "cat": 9447, "frog": 11966, "teddy": 12647}
 FILES = {"hands": "hand.obj", "bunny": "bunny.obj", "cat": "cat.obj", "frog": "frog.obj", "teddy": "teddy.off"}
 #: Meshes refined by midpoint subdivision: name -> (shared mesh, levels). One level takes the
-#: bunny from 3301 vertices (about half the thesis's 6358) to 13200.
-SUBDIVIDED = {"bunny-sub1": ("bunny", 1)}
+#: bunny from 3301 vertices (about half the thesis's 6358) to 13198, the teddy from 14905 to 59614.
+SUBDIVIDED = {"bunny-sub1": ("bunny", 1), "teddy-sub1": ("teddy", 1)}
 RADIUS = 0.4
 #: Centres whose flowline reaches further than RADIUS - EDGE from p are "near the edge".
 EDGE = 0.05
@@ -110,12 +111,16 @@ def extents(mesh, surface, lines, distances):
     return reached.max(1).values
 
 
-def locality_errors(mesh, centres, k, generator, method):
-    """Per-centre locality errors and extents (len(centres),) / r_M; mean |F_in|, escaped, batches.
+def locality_errors(mesh, centres, k, generator, method, agree=RADIUS):
+    """Per-centre locality errors and extents (len(centres),) / r_M; mean |F_in|, escaped, batches, speeds.
 
     Two exponentials per batch of centres instead of per centre: the centres of a batch are at
     least 3 d apart, so their balls are disjoint with a gap of about d; each ball carries its own
     v_in, and the two v_out are drawn on (and normalized over) the faces outside all of them.
+    ``agree`` (r_M, ≤ 1.5 d) is how far out v_in is used: v_in is normalized on F_in as always,
+    so a larger value makes the two fields agree further out without changing v_in or the draws
+    (the same generator state gives the same fields). Speeds are (len(centres),) area-weighted
+    mean |v_in| on the faces at the centre: v_in has mean norm 1 on F_in.
     """
     r_M = mesh.characteristic_length
     t = 0.2 * r_M
@@ -127,13 +132,20 @@ def locality_errors(mesh, centres, k, generator, method):
     groups = batches(mesh.vertices[centres], 3 * RADIUS * r_M)
     errors = torch.empty(len(centres), dtype=torch.float64)
     reach = torch.empty(len(centres), dtype=torch.float64)
+    speeds = torch.empty(len(centres), dtype=torch.float64)
     ball_sizes, escaped = [], 0
     for number, group in enumerate(groups):
         print(f"  batch {number + 1} of {len(groups)}: {len(group)} centres", file=sys.stderr)
         balls = (distances[group][:, mesh.faces] < RADIUS * r_M).any(2)  # (B, |F|)
-        outside = ~balls.any(0)
-        v_ins = random_lb_fields(mesh, gradients, generator, len(group))
-        inner = sum(fields.normalize(mesh, v, faces=ball)[0] * ball.unsqueeze(1) for v, ball in zip(v_ins, balls))
+        wide = (distances[group][:, mesh.faces] < agree * r_M).any(2)
+        # Balls wider than 1.5 d may share a face: it belongs to the first.
+        wide &= wide.cumsum(0) == 1
+        outside = ~wide.any(0)
+        v_ins = [fields.normalize(mesh, v, faces=ball)[0] for v, ball in zip(random_lb_fields(mesh, gradients, generator, len(group)), balls)]
+        inner = sum(v * used.unsqueeze(1) for v, used in zip(v_ins, wide))
+        at_centre = (mesh.faces.unsqueeze(0) == centres[group].view(-1, 1, 1)).any(2)  # (B, |F|)
+        weights = mesh.face_areas * at_centre
+        speeds[group] = torch.stack([(v.norm(dim=1) * w).sum() / w.sum() for v, w in zip(v_ins, weights)])
         lines = []
         for v_out in random_lb_fields(mesh, gradients, generator, 2):
             v = inner + fields.normalize(mesh, v_out, faces=outside)[0] * outside.unsqueeze(1)
@@ -145,7 +157,7 @@ def locality_errors(mesh, centres, k, generator, method):
         errors[group] = sample_errors(lines[0], lines[1], r_M).max(0).values
         reach[group] = extents(mesh, surface, torch.stack(lines), distances[group]) / r_M
         ball_sizes += balls.sum(1).tolist()
-    return errors, reach, float(np.mean(ball_sizes)), escaped, len(groups)
+    return errors, reach, float(np.mean(ball_sizes)), escaped, len(groups), speeds
 
 
 def plot_error_against_extent(results, path):
@@ -178,7 +190,7 @@ def main(argv=None):
     args_parser.add_argument("--k", type=int, default=None, help="eigenfunctions in v_LB")
     args_parser.add_argument("--geodesic", choices=METHODS, default="exact", help="distance that defines F_in")
     args = args_parser.parse_args(argv)
-    names = args.meshes or (["bunny"] if args.quick else list(FILES) + list(SUBDIVIDED))
+    names = args.meshes or (["bunny"] if args.quick else [*FILES, "bunny-sub1"])
     n_centres = args.vertices or (10 if args.quick else 200)
     n_seeds = args.seeds or (1 if args.quick else 3)
     k = args.k or (20 if args.quick else 100)
@@ -207,7 +219,7 @@ def main(argv=None):
             name, mesh.n_vertices, f"{n_seeds}×{n_centres}", f"{np.mean([result[2] for result in per_seed]):.0f}",
             *(f"{q:.2e}" for q in quantiles), f"{errors.max():.2e}",
             " / ".join(f"{result[0].max():.1e}" for result in per_seed),
-            f"{int(per_seed[worst // n_centres][5][worst % n_centres])} (seed {worst // n_centres}, extent "
+            f"{int(per_seed[worst // n_centres][-1][worst % n_centres])} (seed {worst // n_centres}, extent "
             f"{reach[worst]:.2f})",
             f"{thesis:.2e} ({THESIS_VERTICES[SUBDIVIDED.get(name, (name,))[0]]} V)",
             f"{errors.max() / thesis:.2f}", f"{errors.max() * mesh.characteristic_length:.2e}",
