@@ -40,7 +40,7 @@ def sphere_field(mesh):
 
 
 def time_flow(mesh, v, repeats):
-    """(median seconds of D_v + exponential, matrix products, escaped flowlines)."""
+    """(median seconds of D_v + exponential, matrix products, escaped flowlines, the solver's ExpmInfo)."""
     t = 0.1 * mesh.characteristic_length
 
     def run():
@@ -49,7 +49,7 @@ def time_flow(mesh, v, repeats):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FlowlineEscapeWarning)
         seconds, flow = median_time(run, repeats)
-    return seconds, flow.info.matvecs, int(flow.escaped.sum())
+    return seconds, flow.info.matvecs, int(flow.escaped.sum()), flow.info
 
 
 def main(argv=None):
@@ -80,14 +80,18 @@ def main(argv=None):
     }
     png = plot_series(sizes, series, args.out / "timings.png", ylabel="D_v + exponential (s)",
                       title=f"t = 0.1 r_M, n = {SAMPLES}, median of {repeats}")
-    table = [[name, n_vertices, f"{seconds:.3f}", products, escaped]
-             for _, name, n_vertices, seconds, products, escaped in rows]
+    # Steps, basis sizes and the basis limit say where the products go when they grow with |V|.
+    table = [[name, n_vertices, f"{seconds:.3f}", products, f"{1e3 * seconds / products:.2f}", info.accepted_steps,
+              max(info.krylov_sizes, default="–"), f"{info.krylov_m_max} ({info.krylov_m_max_reason})",
+              info.orthogonalization, escaped]
+             for _, name, n_vertices, seconds, products, escaped, info in rows]
     write_report(args.out, "timings", command_line("timings.py", argv), [
         f"Time of D_v (fresh builder) + exponential (Krylov, default tolerance), t = 0.1 r_M, n = {SAMPLES}, "
         f"median of {repeats}; field construction not timed. Shared meshes: random v_LB, k = {K}; icospheres: "
         f"J grad(z + xy), normalized. Plot: {png.name}.",
         "",
-        *markdown_table(["mesh", "|V|", "time (s)", "products", "escaped"], table),
+        *markdown_table(["mesh", "|V|", "time (s)", "products", "ms per product", "Krylov steps", "largest basis",
+                         "basis limit (why)", "orthogonalization", "escaped"], table),
     ])
     return rows
 
