@@ -129,3 +129,14 @@ def test_squeezed_sphere_keeps_the_sphere_and_grades_the_edges():
     # the north pole and s at the south: the edges shrink by about s² from south to north.
     north, south = edge[z > 0.9].mean(), edge[z < -0.9].mean()
     assert 6.0 < float(south / north) < 12.0
+
+
+def test_locality_mesh_statistics_table(tmp_path):
+    if not (SHARED_MESHES / "bunny.obj").is_file():
+        pytest.skip(f"needs bunny.obj from {SHARED_MESHES}, which is absent")
+    rows = load("locality_causes").main(["--mesh-stats", "--meshes", "bunny", "--k", "5", "--out", str(tmp_path)])
+    (name, n_vertices, eigenvalue, *_), = rows
+    assert (name, n_vertices) == ("bunny", 3301)
+    # Weyl's law, λ_k ≈ 4π k / area = k / r_M²: the bunny's 5th is of that order.
+    assert 2.0 < float(eigenvalue) < 12.0
+    assert "|---|" in (tmp_path / "locality_meshes.md").read_text()

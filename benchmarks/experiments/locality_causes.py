@@ -19,6 +19,7 @@ smallest angle of F_in over all centres.
     OMP_NUM_THREADS=1 python benchmarks/experiments/locality_causes.py                # teddy, 3 × 200 centres
     OMP_NUM_THREADS=1 python benchmarks/experiments/locality_causes.py --meshes cat   # another mesh
     python benchmarks/experiments/locality_causes.py --quick                          # bunny, 10 centres, k = 20
+    python benchmarks/experiments/locality_causes.py --mesh-stats --meshes hands cat teddy bunny bunny-sub1 teddy-sub1
 """
 import sys
 from pathlib import Path
@@ -62,6 +63,21 @@ def ball_quality(mesh, centre, angles, edges):
     return float(angles[ball].min()), float(ratio), float(lengths.mean() / r_M)
 
 
+def mesh_statistics(names, k):
+    """Rows of the meshes' resolution and quality and of how fine v_LB's finest eigenfunction is."""
+    rows = []
+    for name in names:
+        mesh = load(name)
+        r_M = mesh.characteristic_length
+        eigenvalues, _ = fields.laplace_beltrami_eigenpairs(mesh, k)
+        edges = mesh.edge_lengths
+        valence = torch.bincount(mesh.faces.flatten(), minlength=mesh.n_vertices)
+        rows.append([name, mesh.n_vertices, f"{eigenvalues[k] * r_M ** 2:.1f}", f"{eigenvalues[k] * edges.mean() ** 2:.3f}",
+                     f"{edges.mean() / r_M:.4f}", f"{edges.max() / edges.min():.2f}", f"{face_angles(mesh).min():.1f}",
+                     f"{int(valence.min())}–{int(valence.max())}"])
+    return rows
+
+
 def main(argv=None):
     """Run the comparison; returns the table rows (summary rows first, then the worst centres)."""
     args_parser = parser(__doc__)
@@ -71,6 +87,7 @@ def main(argv=None):
     args_parser.add_argument("--k", type=int, default=None, help="eigenfunctions in v_LB")
     args_parser.add_argument("--agree", type=float, default=REACH, help=f"how far the fields agree (r_M, ≤ {REACH})")
     args_parser.add_argument("--top", type=int, default=10, help="worst centres listed per mesh")
+    args_parser.add_argument("--mesh-stats", action="store_true", help="only the meshes' table (seconds)")
     args = args_parser.parse_args(argv)
     if not RADIUS < args.agree <= REACH:
         args_parser.error(f"--agree must be in ({RADIUS}, {REACH}]: the exact distance is propagated to {REACH} r_M")
@@ -79,6 +96,16 @@ def main(argv=None):
     n_seeds = args.seeds or (1 if args.quick else 3)
     k = args.k or (20 if args.quick else 100)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.mesh_stats:
+        rows = mesh_statistics(names, k)
+        write_report(args.out, "locality_meshes", command_line("locality_causes.py", argv), [
+            f"λ_k r_M²: how fine v_LB's finest eigenfunction (k = {k}) is in units of r_M (Weyl's law: about k on any "
+            "surface); λ_k h², h = mean edge: how well the mesh resolves it.",
+            "",
+            *markdown_table(["mesh", "|V|", "λ_k r_M²", "λ_k h²", "mean edge / r_M", "longest / shortest edge",
+                             "smallest angle (°)", "valence"], rows),
+        ])
+        return rows
     summary, worst_rows = [], []
     for name in names:
         mesh = load(name)
