@@ -246,7 +246,7 @@ def main(argv=None):
             f"t = 0.2 r_M, n = {SAMPLES}; error = max distance between corresponding samples / r_M (Eq. 6.1; "
             "\"max × r_M\" is the same max not divided, in the mesh's units, in case the thesis's Fig. 6.7 is not divided). "
             f"Extent = furthest geodesic distance either flowline reaches from its centre / r_M; near edge = extent > "
-            f"{RADIUS - EDGE:g} r_M (crossing: > {RADIUS:g} r_M). bunny-sub1 = bunny after one midpoint subdivision "
+            f"{RADIUS - EDGE:g} r_M (crossing: > {RADIUS:g} r_M). bunny-sub1, teddy-sub1 = bunny, teddy after one midpoint subdivision "
             f"(same surface). Plots: {png.name} (E(e_th), seeds pooled), {extent_png.name} (error against extent).",
             "",
             *markdown_table(header, rows),

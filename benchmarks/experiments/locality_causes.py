@@ -171,13 +171,13 @@ def main(argv=None):
         "",
         *markdown_table(["mesh", "|V|", "centres", "median / 99th pct / max", f"the same, {agree}", "thesis max",
                          "ours above it", "max of 200 ≤ thesis", "median max of 200", "ρ(extent)",
-                         "ρ(|v_in| at centre)", "ρ(smallest angle of F_in)", f"centres < {CLOSE:g} rings from d",
+                         "ρ(\\|v_in\\| at centre)", "ρ(smallest angle of F_in)", f"centres < {CLOSE:g} rings from d",
                          f"max, ≥ {CLOSE:g} rings from d"], summary),
         "",
         f"The {args.top} worst centres per mesh (gap = (d − extent) / mean edge length on F_in, in rings):",
         "",
         *markdown_table(["mesh", "centre", "seed", "error", f"error, {agree}", "ratio", "extent / r_M", "gap (rings)",
-                         "|v_in| at centre", "smallest angle of F_in (°)", "largest edge ratio of a face",
+                         "\\|v_in\\| at centre", "smallest angle of F_in (°)", "largest edge ratio of a face",
                          "valence", "mean edge / r_M"], worst_rows),
     ])
     return summary + worst_rows
