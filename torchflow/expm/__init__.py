@@ -34,6 +34,7 @@ from .memory import SolveMemoryError, check_solve_memory
 from .method import Method
 from .ode import expm_multiply_ode
 from .problem import default_tol, make_problem
+from .structure import STRUCTURES, resolve_structure
 from .taylor import expm_multiply_taylor
 from .trajectory import Trajectory
 from .workspace import release_workspace
@@ -49,7 +50,9 @@ METHODS = {
 }
 
 
-def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_info=False, out=None, **options):
+def expm_multiply(
+    A, B, t, *, method="krylov", tol=None, adjoint="auto", structure="auto", return_info=False, out=None, **options
+):
     r"""X(t_i) = exp(t_i A) B for a time or a grid of times.
 
     Parameters
@@ -78,6 +81,17 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         docs). ``"chebyshev"`` needs a stored A (sparse or dense tensor); its backward
         raises a RuntimeError when no degree up to ``chebyshev.SERIES_MAX`` meets tol on
         A's field-of-values box (``"auto"`` then takes the solver's adjoint).
+    structure : {"auto", "general", "hermitian", "skew-hermitian"}
+        For ``"krylov"``: whether A = Aᴴ ("hermitian", e.g. real symmetric: diffusion) or
+        A = −Aᴴ ("skew-hermitian", e.g. A = −iH with H Hermitian: Schrödinger; complex A
+        or B), which runs the Lanczos recurrence (:mod:`.lanczos`) instead of Arnoldi's:
+        no Gram–Schmidt against the basis, one eigendecomposition of a real tridiagonal
+        matrix for every step size and output time. ``"auto"`` (default) checks a stored A
+        once, exactly (:mod:`.structure`: a sample of entries, then all of them against
+        the transposed pattern; a nonsymmetric A costs less than a product); a
+        matrix-free A is general unless declared. A declared structure is trusted, not
+        checked. ``info.recurrence`` and ``info.structure`` say what ran. Other methods
+        ignore it.
     tol : float, optional
         Relative accuracy target of every output, per column c (complex: Hermitian norms):
 
@@ -128,7 +142,7 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         memory available (:func:`torchflow.expm.memory.check_solve_memory`); nothing was
         allocated.
     ValueError
-        Unknown method or adjoint; ``adjoint="chebyshev"`` with a matrix-free A;
+        Unknown method, adjoint or structure; ``structure="skew-hermitian"`` with real A and B; ``adjoint="chebyshev"`` with a matrix-free A;
         non-square A; B not (n,) / (n, k); t not scalar/1-D or not strictly monotone;
         NaN or inf in A, B or t; devices differ; n too large for ``"dense"``.
     TypeError
@@ -138,6 +152,8 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
     if adjoint not in ADJOINTS:
         raise ValueError(f"unknown adjoint {adjoint!r}; choose one of {ADJOINTS}")
+    if structure not in STRUCTURES:
+        raise ValueError(f"unknown structure {structure!r}; choose one of {STRUCTURES}")
     problem = make_problem(A, B, t, out)
     # A given out= is allocated already; only the basis is new.
     check_solve_memory(problem.operator.n, problem.B.shape[1], 0 if out is not None else len(problem.times),
@@ -158,6 +174,9 @@ def expm_multiply(A, B, t, *, method="krylov", tol=None, adjoint="auto", return_
         chosen = preferred(problem, tolerance) if small == "auto" and not options else None
         if chosen is not None:
             chosen_method = METHODS["dense"]
+        else:
+            # Resolved once here: the adjoint's solves on Aᴴ (= ±A) take the same structure.
+            options["structure"] = resolve_structure(problem.operator, structure)
     if requires_grad(problem, t):
         if out is not None:
             raise ValueError("out= cannot be used when A, B or t require grad (the result would not be differentiable)")

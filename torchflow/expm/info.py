@@ -35,6 +35,12 @@ class ExpmInfo:
     exhausted : bool
         For ``"krylov"``: some step found an invariant subspace or spanned the whole space
         (n blocks, fully orthogonalised), which makes that step exact.
+    recurrence : str or None
+        For ``"krylov"``: ``"arnoldi"`` or ``"lanczos"`` (Hermitian or skew-Hermitian A,
+        see ``structure`` of :func:`~torchflow.expm.expm_multiply`).
+    structure : str or None
+        For ``"krylov"``: the structure of A the recurrence used, ``"general"``,
+        ``"hermitian"`` or ``"skew-hermitian"`` (given, or found by ``structure="auto"``).
     chosen : str or None
         Why ``method`` differs from the one asked for: ``method="krylov"`` on a small or
         stiff stored A runs ``"dense"`` (see ``small`` of
@@ -59,6 +65,8 @@ class ExpmInfo:
     error_estimates: Optional[torch.Tensor] = None
     orthogonalization: Optional[str] = None
     exhausted: bool = False
+    recurrence: Optional[str] = None
+    structure: Optional[str] = None
     chosen: Optional[str] = None
     krylov_m_max: Optional[int] = None
     krylov_m_max_reason: Optional[str] = None

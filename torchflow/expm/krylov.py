@@ -43,6 +43,8 @@ _FEW_DOTS = 4
 _EPS64 = torch.finfo(torch.float64).eps
 # orth="auto" with n up to this: full orthogonalisation, basis up to n (exact after n blocks).
 FULL_BELOW = 128
+# Default largest basis of the Lanczos recurrence (structure "hermitian" / "skew-hermitian").
+LANCZOS_M_MAX = 128
 
 
 class Arnoldi:
@@ -74,6 +76,10 @@ class Arnoldi:
         self.H = torch.zeros((m_max + 1, m_max), dtype=hessenberg_dtype(self.dtype), device=operator.device)
         self.scale_seen = torch.zeros((), dtype=torch.float64, device=operator.device)
         self.breakdown_factor = 100 * torch.finfo(self.dtype).eps
+
+    def like(self, buffer):
+        """A new recurrence of this kind on the same operator and sizes, in ``buffer``."""
+        return Arnoldi(self.operator, self.m_max, self.k, buffer)
 
     def start(self, X, weights):
         """Reset the basis to V_1 = X / β, β = ‖X‖_w; returns β (0-d float64).
@@ -117,10 +123,10 @@ class Arnoldi:
         first = 0 if window is None else max(0, j + 1 - window)
         basis = self.V[first:j + 1].view(j + 1 - first, n * k)
         flat = w.view(n * k)
-        coefficients = _dots(basis, self._dual(w))
+        coefficients = dots(basis, self._dual(w))
         flat.addmv_(basis.T, coefficients, alpha=-1)
         if window is None:
-            correction = _dots(basis, self._dual(w))
+            correction = dots(basis, self._dual(w))
             flat.addmv_(basis.T, correction, alpha=-1)
             coefficients = coefficients + correction
         coefficients = coefficients.to(self.H.dtype)
@@ -194,7 +200,7 @@ def column_norms(X):
     return torch.linalg.vector_norm(X, dim=0).to(torch.float64)
 
 
-def _dots(basis, w):
+def dots(basis, w):
     """The Hermitian products ⟨V_i, w⟩ = V_iᴴ w of the rows of ``basis`` (j, N) with w (N,).
 
     As conj(V w̄): conjugating the one vector w, not the j rows (a product with
@@ -241,7 +247,8 @@ def hessenberg_dtype(dtype):
 
 
 def expm_multiply_krylov(
-    problem, tol, *, m_max=None, max_memory="auto", orth="auto", orth_window=2, check_every=4, observer=None
+    problem, tol, *, m_max=None, max_memory="auto", orth="auto", orth_window=2, check_every=4, structure="general",
+    observer=None,
 ):
     """exp(t_i A) B for every t_i of the grid by adaptive Krylov steps with dense output.
 
@@ -282,6 +289,16 @@ def expm_multiply_krylov(
         is more than 1000 times the target (each check is one small exponential and
         one host sync); closer than that, every block; once it falls, the stride is
         extrapolated from the fall (see ``_Stepper._blocks_to_next_check``).
+    structure : {"general", "hermitian", "skew-hermitian"}
+        What A is (:func:`~torchflow.expm.expm_multiply` decides it with ``structure="auto"``,
+        :mod:`.structure`): "general" runs the Arnoldi recurrence above; "hermitian"
+        (A = Aᴴ, e.g. real symmetric) and "skew-hermitian" (A = −Aᴴ, complex blocks) the
+        Lanczos recurrence (:mod:`.lanczos`: no Gram–Schmidt against the basis, a real
+        symmetric tridiagonal T whose one eigendecomposition serves every trial step and
+        output time). ``orth`` then means: "incomplete", the plain three-term recurrence;
+        "full", reorthogonalised against the whole basis; "auto", as for Arnoldi. The
+        default m_max is ``LANCZOS_M_MAX`` (its cost grows like m, as the incomplete
+        recurrence's). ``info.recurrence`` says which ran.
     observer : object, optional
         For the adjoint: ``observer.step(sign, arnoldi, start, step, beta, X, window)``
         after every accepted step (see :meth:`_Stepper.run`), and
@@ -299,15 +316,25 @@ def expm_multiply_krylov(
         raise ValueError(f"orth_window must be a positive integer, got {orth_window}")
     if int(check_every) < 1:
         raise ValueError(f"check_every must be a positive integer, got {check_every}")
+    if structure not in ("general", "hermitian", "skew-hermitian"):
+        raise ValueError(f"structure must be 'general', 'hermitian' or 'skew-hermitian', got {structure!r}")
     operator = problem.operator
     n, k = problem.B.shape
+    lanczos = structure != "general"
+    if lanczos:
+        from .lanczos import Lanczos  # lanczos imports this module
+
+        recurrence = functools.partial(Lanczos, structure=structure)
+    else:
+        recurrence = Arnoldi
     full = orth == "full" or (orth == "auto" and n <= FULL_BELOW)
     if m_max is None:
-        m_max = n if n <= FULL_BELOW else 32 if full else 128
+        m_max = n if n <= FULL_BELOW else LANCZOS_M_MAX if lanczos else 32 if full else 128
     if int(m_max) < 1:
         raise ValueError(f"m_max must be a positive integer, got {m_max}")
     result = problem.new_result()
-    info = ExpmInfo("krylov", tol, orthogonalization="full" if full else "incomplete")
+    info = ExpmInfo("krylov", tol, orthogonalization="full" if full else "incomplete",
+                    recurrence="lanczos" if lanczos else "arnoldi", structure=structure)
     estimates = torch.zeros(len(problem.times), dtype=torch.float64)
     if n and k and problem.sweeps:
         size, info.krylov_m_max_reason = basis_size(int(m_max), n, k, operator.dtype, operator.device, max_memory)
@@ -317,7 +344,7 @@ def expm_multiply_krylov(
             for sweep in problem.sweeps:
                 if stepper.arnoldi is None:
                     buffer = workspace.take((size + 1) * n * k, operator.dtype, operator.device)
-                    stepper.arnoldi = Arnoldi(operator, size, k, buffer)
+                    stepper.arnoldi = recurrence(operator, size, k, buffer)
                 on_step = None if observer is None else functools.partial(observer.step, sweep.sign)
                 stepper.run(sweep, problem.B, result, estimates, on_step=on_step)
                 if observer is not None and observer.keeps(sweep.sign, stepper.arnoldi):

@@ -110,6 +110,16 @@ class Operator:
             return self.product_matrix.mm(X, out=out)
         return mm_into(self.product_matrix, X, out)
 
+    def rotated(self):
+        """iA as an operator (``matmul_into``) whose products count on this one.
+
+        For the Lanczos recurrence of a skew-Hermitian A, which runs on the Hermitian iA
+        (:mod:`.lanczos`). A CSR A is rotated once, entry by entry: A = −iH with H real
+        becomes the real H, one real product with the real view of the block (no complex
+        multiply pass); a dense A is copied once as iA; a matrix-free A gets i·(A X).
+        """
+        return RotatedOperator(self)
+
     def values(self):
         """The stored entries (for finiteness checks), or None for a matrix-free operator."""
         if self.kind == "sparse":
@@ -157,6 +167,30 @@ class Operator:
         if self.kind == "sparse":
             return self.A.to_dense()
         return self.matmul(torch.eye(self.n, dtype=self.dtype, device=self.device))
+
+
+class RotatedOperator:
+    """iA for an :class:`Operator` A (see :meth:`Operator.rotated`); products count on A."""
+
+    def __init__(self, operator):
+        self.operator = operator
+        A = operator.A
+        if operator.kind == "sparse":
+            values = A.values().detach() * 1j
+            self.matrix = product_form(unchecked_csr(A.crow_indices(), A.col_indices(), values, A.shape))
+        elif operator.kind == "dense":
+            self.matrix = A.detach() * 1j
+        else:
+            self.matrix = None
+
+    def matmul_into(self, X, out):
+        """``out`` ← iA @ X for X and ``out`` of shape (n, k); counts one product of A."""
+        if self.matrix is None:
+            return out.copy_(self.operator.matmul(X)).mul_(1j)
+        self.operator.matvecs += 1
+        if isinstance(self.matrix, SplitComplexCSR):
+            return self.matrix.mm(X, out=out)
+        return torch.mm(self.matrix, X, out=out)
 
 
 def product_form(A):

@@ -10,7 +10,6 @@ from typing import Optional
 import torch
 
 from . import workspace
-from .krylov import Arnoldi
 
 
 @dataclass
@@ -84,9 +83,9 @@ class Trajectory:
 
     @staticmethod
     def _new_arnoldi(released):
-        """A fresh buffer for a released Arnoldi's operator and sizes."""
+        """A fresh buffer for a released recurrence (Arnoldi or Lanczos), same operator and sizes."""
         buffer = workspace.take((released.m_max + 1) * released.n * released.k, released.dtype, released.operator.device)
-        return Arnoldi(released.operator, released.m_max, released.k, buffer)
+        return released.like(buffer)
 
     def release(self):
         """Give the bases back to the workspace pool (they are rebuilt if read again)."""

@@ -1,0 +1,159 @@
+r"""Global Lanczos recurrence for Hermitian or skew-Hermitian A (A = ±Aᴴ), with eigen-exponentials.
+
+For A = c·M with M Hermitian (c = 1 for Hermitian A; c = −i, M = iA, for skew-Hermitian
+A) the blocks V_1 = B / β, V_2, … of the Krylov space of M follow the three-term recurrence
+
+    β_j V_{j+1} = M V_j − α_j V_j − β_{j−1} V_{j−1},   α_j = ⟨V_j, M V_j⟩_w (real), β_j = ‖·‖_w,
+
+one product and a few passes over blocks per step (no Gram–Schmidt against the basis),
+and M V_m = V_m T_m + β_m V_{m+1} e_mᵀ with T_m real symmetric tridiagonal, so that
+
+    A V_m = V_m H_m + c β_m V_{m+1} e_mᵀ,   H_m = c T_m,
+
+the same Arnoldi relation the Krylov stepper, its error estimate and the exact adjoint
+read (:mod:`.krylov`, :mod:`.trajectory`). One ``torch.linalg.eigh`` of T_m = Q Λ Qᵀ
+(m × m, real) then gives, for every trial step and every output time s at once,
+
+    exp(s H_m) e_1 = Q exp(s c Λ) Qᵀ e_1,
+    c β_m e_mᵀ ∫_0^s exp(u H_m) e_1 du = c β_m Σ_j Q_{mj} Q_{1j} s φ(s c λ_j),   φ(z) = (e^z − 1)/z,
+
+instead of a small matrix exponential per trial (for skew-Hermitian A, exp(s c Λ) is
+unitary and the eigen-vectors are orthogonal to rounding: the coefficients err by about
+ε‖sA‖, the level of any method). T_m is symmetric by construction, which an Arnoldi
+Hessenberg matrix of a skew-Hermitian A is only to rounding.
+
+No reorthogonalisation by default (the window of the incomplete Arnoldi recurrence is
+the three terms): the basis loses orthogonality once Ritz values converge, which leaves
+the approximation of exp(sA)B and its error estimate intact (Druskin & Knizhnerman 1991;
+Greenbaum 1989 for the finite-precision recurrence). ``window=None`` reorthogonalises
+every block against the whole basis (CGS2, keeping T tridiagonal), the stepper's
+fall-back and its mode for n ≤ ``krylov.FULL_BELOW``, where n blocks span the space.
+
+M's products: for Hermitian A, A's own; for skew-Hermitian A, those of iA
+(:meth:`~.linear_operator.Operator.rotated`: a complex CSR A = −iH with H real becomes
+the real H, applied to the real view of the blocks, no complex multiply pass). The
+inner products, updates and norms run on the real views of the blocks: with real
+coefficients the recurrence is real-linear.
+"""
+import torch
+
+from .krylov import Arnoldi, dots
+
+STRUCTURES = ("hermitian", "skew-hermitian")
+
+
+class Lanczos(Arnoldi):
+    """Lanczos recurrence on M = A (Hermitian A) or M = iA (skew-Hermitian A): the Arnoldi interface.
+
+    Parameters
+    ----------
+    operator : Operator
+        A, Hermitian or skew-Hermitian (not checked here: see :mod:`.structure`). A
+        skew-Hermitian A must be complex (M = iA is).
+    m_max, k, buffer
+        As for :class:`~.krylov.Arnoldi`.
+    structure : {"hermitian", "skew-hermitian"}
+
+    ``H`` holds H_m = c T_m (dense, for the stepper and the adjoint); ``exponentials``
+    reads one eigendecomposition of T_m per basis size.
+    """
+
+    def __init__(self, operator, m_max, k, buffer=None, structure="hermitian"):
+        if structure not in STRUCTURES:
+            raise ValueError(f"Lanczos structure must be one of {STRUCTURES}, got {structure!r}")
+        if structure == "skew-hermitian" and not operator.dtype.is_complex:
+            raise ValueError("the Lanczos recurrence of a skew-Hermitian A needs complex blocks (M = iA is complex)")
+        super().__init__(operator, m_max, k, buffer)
+        self.structure = structure
+        self.factor = 1.0 if structure == "hermitian" else -1j
+        self.product = operator if structure == "hermitian" else operator.rotated()
+        # Real views of the blocks: the recurrence is real-linear (real α_j, β_j).
+        real = torch.view_as_real(self.V) if self.V.is_complex() else self.V
+        self.flat = real.reshape(m_max + 1, -1)
+        self.alpha = torch.zeros(m_max, dtype=torch.float64, device=operator.device)
+        self.beta = torch.zeros(m_max, dtype=torch.float64, device=operator.device)
+        self._eigen = None
+
+    def like(self, buffer):
+        return Lanczos(self.operator, self.m_max, self.k, buffer, self.structure)
+
+    def start(self, X, weights):
+        self._eigen = None
+        beta = super().start(X, weights)
+        real_weights = None if self.weights is None else self.start_weights.to(self.flat.dtype)
+        if real_weights is not None and self.V.is_complex():
+            real_weights = real_weights[:, None]  # (k, 1) against (n, k, 2): both parts of column c
+        self.real_weights = real_weights
+        return beta
+
+    def _real_dual(self, j):
+        """The flat real vector whose dot product with a flat real block is ⟨V_j, ·⟩_w (real part)."""
+        if self.real_weights is None:
+            return self.flat[j]
+        view = torch.view_as_real(self.V[j]) if self.V.is_complex() else self.V[j]
+        return (view * self.real_weights).reshape(-1)
+
+    def extend(self, window):
+        """Add one block: the three-term recurrence (``window`` an integer), or with full
+        reorthogonalisation (``window=None``, CGS2 against the whole basis)."""
+        j = self.size
+        self._eigen = None
+        self.product.matmul_into(self.V[j], self.V[j + 1])
+        flat = self.flat[j + 1]
+        alpha = torch.dot(self._real_dual(j), flat)
+        if j == 0:
+            flat.addcmul_(self.flat[0], alpha.to(flat.dtype), value=-1)
+        else:
+            # One pass over the two previous blocks (adjacent rows of the buffer).
+            coefficients = torch.stack([self.beta[j - 1], alpha]).to(flat.dtype)
+            flat.addmv_(self.flat[j - 1:j + 1].T, coefficients, alpha=-1)
+        if window is None:
+            # Hermitian products (complex blocks): the rounding has components along i·V_i too.
+            n, k = self.V.shape[1:]
+            basis = self.V[: j + 1].view(j + 1, n * k)
+            w = self.V[j + 1]
+            for _ in range(2):
+                w.view(n * k).addmv_(basis.T, dots(basis, self._dual(w)), alpha=-1)
+        norm = self.norm(self.V[j + 1])
+        self.scale_seen = torch.maximum(self.scale_seen, torch.maximum(alpha.abs(), norm))
+        self.broken = self.broken | (norm <= self.breakdown_factor * self.scale_seen)
+        if window is None and j + 1 == self.n:
+            self.broken = torch.ones_like(self.broken)
+        norm = torch.where(self.broken, 0.0, norm)
+        self.alpha[j], self.beta[j] = alpha, norm
+        self.H[j, j] = alpha * self.factor
+        self.H[j + 1, j] = norm * self.factor
+        if j > 0:
+            self.H[j - 1, j] = self.beta[j - 1] * self.factor
+        inverse = torch.where(self.broken, 0.0, 1 / norm.clamp_min(torch.finfo(torch.float64).tiny))
+        flat.mul_(inverse.to(flat.dtype))
+        self.size = j + 1
+
+    def _eigendecomposition(self):
+        """(λ, Q) of T_m, m = size, computed once per size."""
+        m = self.size
+        if self._eigen is None or self._eigen[0] != m:
+            T = torch.diag(self.alpha[:m])
+            if m > 1:
+                off = self.beta[: m - 1]
+                T = T + torch.diag(off, 1) + torch.diag(off, -1)
+            self._eigen = (m,) + tuple(torch.linalg.eigh(T))
+        return self._eigen[1:]
+
+    def exponentials(self, sign, steps):
+        """exp(sign·s·Ĥ)[:, 0] for every s in ``steps``: (len(steps), size + 1), as :meth:`Arnoldi.exponentials`.
+
+        From one eigendecomposition of T_m: exp(s H) e_1 = Q exp(s c Λ) Qᵀ e_1 and the
+        last entry c β_m Σ_j Q_{mj} Q_{1j} s φ(s c λ_j) (module docstring).
+        """
+        m = self.size
+        lam, Q = self._eigendecomposition()
+        dtype = self.H.dtype
+        s = torch.tensor(steps, dtype=torch.float64, device=lam.device)[:, None]
+        z = (sign * s * lam).to(dtype) * self.factor  # (q, m): s c λ_j
+        first = Q[0].to(dtype)
+        coefficients = (torch.exp(z) * first) @ Q.T.to(dtype)  # (q, m)
+        safe = torch.where(z == 0, torch.ones_like(z), z)
+        phi = torch.where(z == 0, torch.ones_like(z), torch.expm1(z) / safe)
+        last = (phi * s.to(dtype) * (Q[m - 1].to(dtype) * first)).sum(1) * (self.beta[m - 1] * self.factor * sign)
+        return torch.cat([coefficients, last[:, None]], dim=1)
