@@ -50,7 +50,7 @@ def _case(kind, dtype):
     generator = torch.Generator().manual_seed(7)
     complex_dtype = dtype.is_complex
     if kind == "real-symmetric":  # a diffusion operator, dtype may be real
-        A = -(N / 4) * _laplacian_1d(N) / 4 + _sparse_symmetric(N, 1)
+        A = -2 * _laplacian_1d(N) + _sparse_symmetric(N, 1)
     elif kind == "hermitian":
         A = _sparse_symmetric(N, 2, complex_values=True)
     elif kind == "skew-hermitian":
