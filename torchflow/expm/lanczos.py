@@ -32,8 +32,13 @@ fall-back and its mode for n ≤ ``krylov.FULL_BELOW``, where n blocks span the 
 M's products: for Hermitian A, A's own; for skew-Hermitian A, those of iA
 (:meth:`~.linear_operator.Operator.rotated`: a complex CSR A = −iH with H real becomes
 the real H, applied to the real view of the blocks, no complex multiply pass). The
-inner products, updates and norms run on the real views of the blocks: with real
-coefficients the recurrence is real-linear.
+inner products and updates run on the real views of the blocks (with real coefficients
+the recurrence is real-linear): a dot product for α_j, one ``addmv`` over the two
+previous blocks (adjacent rows of the buffer), a norm and a scaling per block. The
+scalars go to the host (two syncs per block, cheap on the CPU; the products dominate on
+a GPU), and H is written when it is read. (β_j² = ‖W‖² − α_j² − β_{j−1}² from the same
+pass as α_j would save two passes, but it amplifies the normalisation error by about
+2α_j²/β_j² per block: on the Schrödinger example the basis lost its norms within 10 blocks.)
 """
 import torch
 
@@ -54,8 +59,9 @@ class Lanczos(Arnoldi):
         As for :class:`~.krylov.Arnoldi`.
     structure : {"hermitian", "skew-hermitian"}
 
-    ``H`` holds H_m = c T_m (dense, for the stepper and the adjoint); ``exponentials``
-    reads one eigendecomposition of T_m per basis size.
+    ``H`` is H_m = c T_m (dense, written from α, β when read: by the stepper once per
+    step and by the adjoint's records); ``exponentials`` reads one eigendecomposition of
+    T_m per basis size.
     """
 
     def __init__(self, operator, m_max, k, buffer=None, structure="hermitian"):
@@ -63,6 +69,7 @@ class Lanczos(Arnoldi):
             raise ValueError(f"Lanczos structure must be one of {STRUCTURES}, got {structure!r}")
         if structure == "skew-hermitian" and not operator.dtype.is_complex:
             raise ValueError("the Lanczos recurrence of a skew-Hermitian A needs complex blocks (M = iA is complex)")
+        self.alphas, self.betas, self._written, self.size = [], [], 0, 0
         super().__init__(operator, m_max, k, buffer)
         self.structure = structure
         self.factor = 1.0 if structure == "hermitian" else -1j
@@ -70,16 +77,38 @@ class Lanczos(Arnoldi):
         # Real views of the blocks: the recurrence is real-linear (real α_j, β_j).
         real = torch.view_as_real(self.V) if self.V.is_complex() else self.V
         self.flat = real.reshape(m_max + 1, -1)
-        self.alpha = torch.zeros(m_max, dtype=torch.float64, device=operator.device)
-        self.beta = torch.zeros(m_max, dtype=torch.float64, device=operator.device)
         self._eigen = None
 
     def like(self, buffer):
         return Lanczos(self.operator, self.m_max, self.k, buffer, self.structure)
 
+    @property
+    def H(self):
+        """H_m = c T_m in the (m_max + 1) × m_max Hessenberg layout, up to the current size."""
+        H = self._hessenberg
+        first, size = self._written, self.size
+        if first < size:
+            columns = torch.arange(first, size, device=H.device)
+            alphas = torch.tensor(self.alphas[first:size], dtype=torch.float64, device=H.device) * self.factor
+            betas = torch.tensor(self.betas[max(first - 1, 0):size], dtype=torch.float64, device=H.device) * self.factor
+            below = betas[1:] if first > 0 else betas
+            H[columns, columns] = alphas.to(H.dtype)
+            H[columns + 1, columns] = below.to(H.dtype)
+            above = columns[columns > 0]
+            H[above - 1, above] = betas[: len(above)].to(H.dtype)
+            self._written = size
+        return H
+
+    @H.setter
+    def H(self, value):
+        self._hessenberg = value
+
     def start(self, X, weights):
         self._eigen = None
+        self.alphas, self.betas, self._written, self.size = [], [], 0, 0
         beta = super().start(X, weights)
+        self.broken = bool(self.broken)
+        self.scale = 0.0
         real_weights = None if self.weights is None else self.start_weights.to(self.flat.dtype)
         if real_weights is not None and self.V.is_complex():
             real_weights = real_weights[:, None]  # (k, 1) against (n, k, 2): both parts of column c
@@ -87,7 +116,7 @@ class Lanczos(Arnoldi):
         return beta
 
     def _real_dual(self, j):
-        """The flat real vector whose dot product with a flat real block is ⟨V_j, ·⟩_w (real part)."""
+        """The flat real vector whose dot product with a flat real block is Re⟨V_j, ·⟩_w."""
         if self.real_weights is None:
             return self.flat[j]
         view = torch.view_as_real(self.V[j]) if self.V.is_complex() else self.V[j]
@@ -100,12 +129,12 @@ class Lanczos(Arnoldi):
         self._eigen = None
         self.product.matmul_into(self.V[j], self.V[j + 1])
         flat = self.flat[j + 1]
-        alpha = torch.dot(self._real_dual(j), flat)
+        alpha = float(torch.dot(self._real_dual(j), flat))
         if j == 0:
-            flat.addcmul_(self.flat[0], alpha.to(flat.dtype), value=-1)
+            flat.add_(self.flat[0], alpha=-alpha)
         else:
             # One pass over the two previous blocks (adjacent rows of the buffer).
-            coefficients = torch.stack([self.beta[j - 1], alpha]).to(flat.dtype)
+            coefficients = torch.tensor([self.betas[j - 1], alpha], dtype=flat.dtype, device=flat.device)
             flat.addmv_(self.flat[j - 1:j + 1].T, coefficients, alpha=-1)
         if window is None:
             # Hermitian products (complex blocks): the rounding has components along i·V_i too.
@@ -114,28 +143,29 @@ class Lanczos(Arnoldi):
             w = self.V[j + 1]
             for _ in range(2):
                 w.view(n * k).addmv_(basis.T, dots(basis, self._dual(w)), alpha=-1)
-        norm = self.norm(self.V[j + 1])
-        self.scale_seen = torch.maximum(self.scale_seen, torch.maximum(alpha.abs(), norm))
-        self.broken = self.broken | (norm <= self.breakdown_factor * self.scale_seen)
+        norm = float(self.norm(self.V[j + 1]))
+        self.scale = max(self.scale, abs(alpha), norm)
+        self.broken = self.broken or norm <= float(self.breakdown_factor) * self.scale
         if window is None and j + 1 == self.n:
-            self.broken = torch.ones_like(self.broken)
-        norm = torch.where(self.broken, 0.0, norm)
-        self.alpha[j], self.beta[j] = alpha, norm
-        self.H[j, j] = alpha * self.factor
-        self.H[j + 1, j] = norm * self.factor
-        if j > 0:
-            self.H[j - 1, j] = self.beta[j - 1] * self.factor
-        inverse = torch.where(self.broken, 0.0, 1 / norm.clamp_min(torch.finfo(torch.float64).tiny))
-        flat.mul_(inverse.to(flat.dtype))
+            self.broken = True
+        if self.broken:
+            norm = 0.0
+        self.alphas.append(alpha)
+        self.betas.append(norm)
+        flat.mul_(0.0 if self.broken else 1 / norm)
         self.size = j + 1
+
+    def hessenberg_norm(self):
+        return self.H[: self.size + 1, : self.size].abs().sum(0).max()
 
     def _eigendecomposition(self):
         """(λ, Q) of T_m, m = size, computed once per size."""
         m = self.size
         if self._eigen is None or self._eigen[0] != m:
-            T = torch.diag(self.alpha[:m])
+            device = self.V.device
+            T = torch.diag(torch.tensor(self.alphas, dtype=torch.float64, device=device))
             if m > 1:
-                off = self.beta[: m - 1]
+                off = torch.tensor(self.betas[: m - 1], dtype=torch.float64, device=device)
                 T = T + torch.diag(off, 1) + torch.diag(off, -1)
             self._eigen = (m,) + tuple(torch.linalg.eigh(T))
         return self._eigen[1:]
@@ -148,12 +178,12 @@ class Lanczos(Arnoldi):
         """
         m = self.size
         lam, Q = self._eigendecomposition()
-        dtype = self.H.dtype
+        dtype = self._hessenberg.dtype
         s = torch.tensor(steps, dtype=torch.float64, device=lam.device)[:, None]
         z = (sign * s * lam).to(dtype) * self.factor  # (q, m): s c λ_j
         first = Q[0].to(dtype)
         coefficients = (torch.exp(z) * first) @ Q.T.to(dtype)  # (q, m)
         safe = torch.where(z == 0, torch.ones_like(z), z)
         phi = torch.where(z == 0, torch.ones_like(z), torch.expm1(z) / safe)
-        last = (phi * s.to(dtype) * (Q[m - 1].to(dtype) * first)).sum(1) * (self.beta[m - 1] * self.factor * sign)
+        last = (phi * s.to(dtype) * (Q[m - 1].to(dtype) * first)).sum(1) * (self.betas[m - 1] * self.factor * sign)
         return torch.cat([coefficients, last[:, None]], dim=1)
