@@ -3,14 +3,16 @@ r"""A 2-D Schrödinger wave packet in a harmonic trap: ψ(t) = exp(−i t H) ψ�
     i ∂ψ/∂t = H ψ,   H = −Δ_h + ω² |x|²   on [−½, ½]², Dirichlet, 256 × 256 interior points,
 
 with the 5-point Laplacian Δ_h (h = 1/257): A = −iH is a complex CSR, skew-Hermitian,
-‖tA‖₁ ≈ 530 at t = 1e-3, so exp(tA) is unitary and ‖ψ(t)‖ = ‖ψ₀‖. ψ₀ is a Gaussian
+‖tA‖₁ ≈ 548 at t = 1e-3, so exp(tA) is unitary and ‖ψ(t)‖ = ‖ψ₀‖. torchflow finds that
+structure (``structure="auto"``) and runs the Lanczos recurrence on the real H (the work
+column says which recurrence ran; ``--structure general`` runs Arnoldi). ψ₀ is a Gaussian
 packet moving to the upper right; 30 frames on t ∈ [0, 1e-3] in one call. Printed: the
 time of torchflow (default tol 1e-8 and tol 1e-12) and of scipy's ``expm_multiply``
 (medians of ``--repeats``), each one's error against a tol-1e-13 torchflow reference
-(cross-checked against scipy), and the norm drift max_t |‖ψ(t)‖/‖ψ₀‖ − 1|. Writes the
+(Arnoldi's recurrence; cross-checked against scipy), and the norm drift max_t |‖ψ(t)‖/‖ψ₀‖ − 1|. Writes the
 frames |ψ|² as one PNG.
 
-    python examples/schrodinger.py [--grid 256] [--repeats 3] [--out examples/out]
+    python examples/schrodinger.py [--grid 256] [--repeats 3] [--threads 1] [--structure auto] [--out examples/out]
 """
 import argparse
 import os
@@ -107,6 +109,10 @@ def main(argv=None):
         "--threads", type=int, default=None,
         help="torch threads (default: torch's own); on a machine shared with other jobs 1 avoids oversubscription",
     )
+    parser.add_argument(
+        "--structure", default="auto", choices=["auto", "general", "hermitian", "skew-hermitian"],
+        help="structure= of expm_multiply (auto: Lanczos for this skew-Hermitian A; general: Arnoldi)",
+    )
     parser.add_argument("--out", type=Path, default=Path("examples/out"))
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -125,13 +131,16 @@ def main(argv=None):
         f"{torch.get_num_threads()} torch thread(s)"
     )
 
-    reference = tf.expm_multiply(A, B, times, tol=1e-13).numpy()
+    # The reference runs Arnoldi's recurrence, independent of the Lanczos runs it judges.
+    reference = tf.expm_multiply(A, B, times, tol=1e-13, structure="general").numpy()
     rows = []
     for tol in (1e-8, 1e-12):
-        seconds, (psi, info) = timed(lambda: tf.expm_multiply(A, B, times, tol=tol, return_info=True), args.repeats)
+        seconds, (psi, info) = timed(
+            lambda: tf.expm_multiply(A, B, times, tol=tol, structure=args.structure, return_info=True), args.repeats
+        )
         psi = psi.numpy()
         rows.append((f"torchflow krylov tol={tol:g}", seconds, relative_error(psi, reference), drift(psi),
-                     f"{info.matvecs} products, {info.accepted_steps} steps"))
+                     f"{info.matvecs} products, {info.accepted_steps} steps, {info.recurrence}"))
     if not args.no_scipy:
         def scipy_run():
             return scipy.sparse.linalg.expm_multiply(A_scipy, psi0, start=0, stop=T_END, num=FRAMES, endpoint=True)

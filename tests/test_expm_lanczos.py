@@ -266,3 +266,24 @@ def test_gradcheck_on_the_lanczos_path(structure, dtype):
         return X
 
     assert torch.autograd.gradcheck(f, (P, B), eps=1e-6, atol=1e-6, rtol=1e-5, fast_mode=True)
+
+
+@pytest.mark.parametrize("kind", ["real-symmetric", "-iH"])
+def test_columns_of_different_scales_meet_their_own_tolerance(kind):
+    # Weighted inner product (columns 1 and 1e-6 apart): each column relative to its own norm.
+    A, B = _case(kind, torch.complex128 if kind == "-iH" else torch.float64)
+    B = B * torch.tensor([1.0, 1e-6], dtype=torch.float64)
+    X, info = expm_multiply(A.to_sparse_csr(), B, TIMES, tol=1e-10, return_info=True)
+    assert info.recurrence == "lanczos"
+    reference = _reference(A, B, TIMES)
+    for c in range(2):
+        assert _relative_error(X[..., c], reference[..., c]) <= 1e-9
+
+
+def test_diagonal_and_identity_matrices_take_the_lanczos_path():
+    diagonal = torch.diag(torch.linspace(-2, 1, N, dtype=torch.float64))
+    B = torch.ones(N, 1, dtype=torch.float64)
+    for A in (diagonal, diagonal.to_sparse_csr(), torch.eye(N, dtype=torch.float64).to_sparse_csr()):
+        X, info = expm_multiply(A, B, TIMES, tol=1e-12, return_info=True)
+        assert info.structure == "hermitian"
+        assert _relative_error(X, _reference(A.to_dense(), B, TIMES)) <= 1e-11

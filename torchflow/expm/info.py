@@ -32,6 +32,8 @@ class ExpmInfo:
     orthogonalization : str or None
         For ``"krylov"``: the Gram–Schmidt variant that produced the last step
         (``"incomplete"`` or ``"full"``; ``orth="auto"`` starts incomplete and may switch).
+        With ``recurrence="lanczos"``, "incomplete" is the plain three-term recurrence and
+        "full" the one reorthogonalised against the whole basis.
     exhausted : bool
         For ``"krylov"``: some step found an invariant subspace or spanned the whole space
         (n blocks, fully orthogonalised), which makes that step exact.

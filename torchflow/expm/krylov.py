@@ -43,8 +43,6 @@ _FEW_DOTS = 4
 _EPS64 = torch.finfo(torch.float64).eps
 # orth="auto" with n up to this: full orthogonalisation, basis up to n (exact after n blocks).
 FULL_BELOW = 128
-# Default largest basis of the Lanczos recurrence (structure "hermitian" / "skew-hermitian").
-LANCZOS_M_MAX = 128
 
 
 class Arnoldi:
@@ -296,9 +294,8 @@ def expm_multiply_krylov(
         Lanczos recurrence (:mod:`.lanczos`: no Gram–Schmidt against the basis, a real
         symmetric tridiagonal T whose one eigendecomposition serves every trial step and
         output time). ``orth`` then means: "incomplete", the plain three-term recurrence;
-        "full", reorthogonalised against the whole basis; "auto", as for Arnoldi. The
-        default m_max is ``LANCZOS_M_MAX`` (its cost grows like m, as the incomplete
-        recurrence's). ``info.recurrence`` says which ran.
+        "full", reorthogonalised against the whole basis; "auto", as for Arnoldi; and
+        the m_max defaults are the same. ``info.recurrence`` says which ran.
     observer : object, optional
         For the adjoint: ``observer.step(sign, arnoldi, start, step, beta, X, window)``
         after every accepted step (see :meth:`_Stepper.run`), and
@@ -329,7 +326,7 @@ def expm_multiply_krylov(
         recurrence = Arnoldi
     full = orth == "full" or (orth == "auto" and n <= FULL_BELOW)
     if m_max is None:
-        m_max = n if n <= FULL_BELOW else LANCZOS_M_MAX if lanczos else 32 if full else 128
+        m_max = n if n <= FULL_BELOW else 32 if full else 128
     if int(m_max) < 1:
         raise ValueError(f"m_max must be a positive integer, got {m_max}")
     result = problem.new_result()

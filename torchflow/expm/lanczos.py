@@ -155,9 +155,6 @@ class Lanczos(Arnoldi):
         flat.mul_(0.0 if self.broken else 1 / norm)
         self.size = j + 1
 
-    def hessenberg_norm(self):
-        return self.H[: self.size + 1, : self.size].abs().sum(0).max()
-
     def _eigendecomposition(self):
         """(λ, Q) of T_m, m = size, computed once per size."""
         m = self.size
