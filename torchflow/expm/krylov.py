@@ -38,6 +38,9 @@ _CLOSE = 1e3
 # product for 4 offsets takes 140 ms, for 30 offsets 274 ms), and the most per product.
 _PACKING = 20
 _LONGEST_RUN = 256
+# Outputs of a step (bytes) up to which they are combined by basis segments instead (see
+# _Stepper._combine_by_segments): a few times the L2 cache and within a shared L3.
+_SEGMENTED_BYTES = 16 * 2**20
 # Complex Gram–Schmidt with at most this many basis blocks: a dot product per block.
 _FEW_DOTS = 4
 _EPS64 = torch.finfo(torch.float64).eps
@@ -449,8 +452,10 @@ class _Stepper:
         of truncating y. Truncation: early offsets need few basis blocks (y_i(s) decays
         like (s‖A‖)^i / i!), so coefficients below 1e-2·tol·‖X‖_ref (the smallest column
         in weighted units) are dropped from the tail, and each chunk of offsets (see
-        :func:`_chunks`) uses only the leading blocks it needs; the dropped mass bounds
-        the truncation error. A step end that is no output is its own product.
+        :func:`_chunks`) uses only the leading blocks it needs, or, for consecutive
+        outputs that fit in ``_SEGMENTED_BYTES``, each output its own leading blocks
+        (:meth:`_combine_by_segments`); the dropped mass bounds the truncation error. A
+        step end that is no output is its own product.
         """
         q, m = coefficients.shape
         live = self.spread > 0
@@ -460,7 +465,14 @@ class _Stepper:
         lengths = (significant * positions).max(1).values.clamp_min(1).tolist()
         kept = torch.zeros((q, m), dtype=torch.bool, device=coefficients.device)
         values = None
-        for start, stop in _chunks(lengths[: len(outputs)]):
+        count = len(outputs)
+        block_bytes = self.arnoldi.V[0].numel() * self.arnoldi.V.element_size()
+        segmented = count > 1 and count * block_bytes <= _SEGMENTED_BYTES and result.dtype == self.arnoldi.dtype and (
+            outputs == list(range(outputs[0], outputs[0] + count))
+        )
+        if segmented:
+            values = self._combine_by_segments(coefficients[:count], lengths[:count], result, outputs[0], kept)
+        for start, stop in () if segmented else _chunks(lengths[:count]):
             size = max(lengths[start:stop])
             kept[start:stop, :size] = True
             written = outputs[start:stop]
@@ -476,6 +488,32 @@ class _Stepper:
             values = self.arnoldi.combine(coefficients[-1:, : lengths[-1]])
         dropped = torch.where(kept, 0.0, coefficients.abs()).sum(1).max() * self.spread
         return values[-1], dropped
+
+    def _combine_by_segments(self, coefficients, lengths, result, first, kept):
+        """Consecutive outputs of a step by basis segments, into ``result[first:]``; returns them.
+
+        Output i needs the blocks below L_i (made nondecreasing); the segment of blocks
+        [L_{i−1}, L_i) is added to outputs i, i+1, … by one product, so every block is
+        read once and output i combines only its L_i blocks (against max L for all of
+        them in one product); the outputs are read again per segment, which is cheap
+        while they fit in the cache (``_SEGMENTED_BYTES``). On the Schrödinger example
+        (15 outputs of blocks up to 128, n = 65536 complex) 33 ms against 77 ms.
+        """
+        count, m = coefficients.shape
+        n, k = self.arnoldi.V.shape[1:]
+        out = result[first:first + count].view(count, n * k)
+        basis = self.arnoldi.V.view(-1, n * k)
+        block = coefficients.to(self.arnoldi.dtype)
+        bound = 0
+        for i in range(count):
+            upper = max(bound, lengths[i])
+            kept[i:count, :upper] = True
+            if i == 0:
+                torch.mm(block[:, :upper], basis[:upper], out=out)
+            elif upper > bound:
+                out[i:].addmm_(block[i:, bound:upper], basis[bound:upper])
+            bound = upper
+        return result[first:first + count]
 
     def _fall_back(self):
         self.window = None
