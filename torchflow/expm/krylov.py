@@ -452,8 +452,8 @@ class _Stepper:
         of truncating y. Truncation: early offsets need few basis blocks (y_i(s) decays
         like (s‖A‖)^i / i!), so coefficients below 1e-2·tol·‖X‖_ref (the smallest column
         in weighted units) are dropped from the tail, and each chunk of offsets (see
-        :func:`_chunks`) uses only the leading blocks it needs, or, for consecutive
-        outputs that fit in ``_SEGMENTED_BYTES``, each output its own leading blocks
+        :func:`_chunks`) uses only the leading blocks it needs, or, for the outputs of
+        a step that fit in ``_SEGMENTED_BYTES``, each output its own leading blocks
         (:meth:`_combine_by_segments`); the dropped mass bounds the truncation error. A
         step end that is no output is its own product.
         """
@@ -467,11 +467,9 @@ class _Stepper:
         values = None
         count = len(outputs)
         block_bytes = self.arnoldi.V[0].numel() * self.arnoldi.V.element_size()
-        segmented = count > 1 and count * block_bytes <= _SEGMENTED_BYTES and result.dtype == self.arnoldi.dtype and (
-            outputs == list(range(outputs[0], outputs[0] + count))
-        )
+        segmented = count > 1 and count * block_bytes <= _SEGMENTED_BYTES
         if segmented:
-            values = self._combine_by_segments(coefficients[:count], lengths[:count], result, outputs[0], kept)
+            values = self._combine_by_segments(coefficients[:count], lengths[:count], result, outputs, kept)
         for start, stop in () if segmented else _chunks(lengths[:count]):
             size = max(lengths[start:stop])
             kept[start:stop, :size] = True
@@ -489,8 +487,8 @@ class _Stepper:
         dropped = torch.where(kept, 0.0, coefficients.abs()).sum(1).max() * self.spread
         return values[-1], dropped
 
-    def _combine_by_segments(self, coefficients, lengths, result, first, kept):
-        """Consecutive outputs of a step by basis segments, into ``result[first:]``; returns them.
+    def _combine_by_segments(self, coefficients, lengths, result, outputs, kept):
+        """The outputs of a step by basis segments, into ``result[outputs]``; returns them (working dtype).
 
         Output i needs the blocks below L_i (made nondecreasing); the segment of blocks
         [L_{i−1}, L_i) is added to outputs i, i+1, … by one product, so every block is
@@ -501,7 +499,12 @@ class _Stepper:
         """
         count, m = coefficients.shape
         n, k = self.arnoldi.V.shape[1:]
-        out = result[first:first + count].view(count, n * k)
+        direct = result.dtype == self.arnoldi.dtype and outputs == list(range(outputs[0], outputs[0] + count))
+        # Narrower samples (float32 out of a float64 solve) are rounded once, from the same sums.
+        values = result[outputs[0]:outputs[0] + count] if direct else torch.empty(
+            (count, n, k), dtype=self.arnoldi.dtype, device=result.device
+        )
+        out = values.view(count, n * k)
         basis = self.arnoldi.V.view(-1, n * k)
         block = coefficients.to(self.arnoldi.dtype)
         bound = 0
@@ -513,7 +516,9 @@ class _Stepper:
             elif upper > bound:
                 out[i:].addmm_(block[i:, bound:upper], basis[bound:upper])
             bound = upper
-        return result[first:first + count]
+        if not direct:
+            result[outputs] = values.to(result.dtype)
+        return values
 
     def _fall_back(self):
         self.window = None
