@@ -181,26 +181,23 @@ def _one_ring_pattern(mesh):
     term_dtype = index_dtype if zero < 2**31 else torch.long
     faces_per_edge = int(topo.edge_face_count.max()) if topo.n_edges else 1
     forward = topo.halfedge_forward.reshape(-1)
-    in_upper_slot, in_lower_slot = [], []
+    terms = torch.full((faces_per_edge, nnz), zero, dtype=term_dtype, device=device)
+    # Row k: the k-th face's term of every edge, written to the edge's upper then lower slot.
+    edge_slots = torch.cat([upper_slot, lower_slot])
     for k in range(faces_per_edge):
         # Every edge has a first face; a k-th one only where it has that many.
         position = topo.edge_start + k
         if k:
             position.clamp_max_(n_half_edges - 1)
-        half_edge = gather_rows(topo.halfedges_by_edge, position)
-        # A half-edge that runs lower -> upper has its tail in row `lower`: the upper slot's term.
+        half_edge = gather_rows(topo.halfedges_by_edge, position).to(term_dtype)
+        # A half-edge that runs lower -> upper has its tail in row `lower`: the upper slot takes its
+        # tail-row term (at h), the lower slot its head-row term (at 3|F| + h); the other way round
+        # where it runs down.
         runs_up = gather_rows(forward, half_edge)
-        tail_term, head_term = half_edge, half_edge + n_half_edges
+        term = half_edge.repeat(2).add_(torch.cat([~runs_up, runs_up]).to(term_dtype), alpha=n_half_edges)
         if k:
-            absent = topo.edge_face_count <= k
-            tail_term.masked_fill_(absent, zero)
-            head_term.masked_fill_(absent, zero)
-        in_upper_slot.append(torch.where(runs_up, tail_term, head_term))
-        in_lower_slot.append(torch.where(runs_up, head_term, tail_term))
-    terms = torch.full((faces_per_edge, nnz), zero, dtype=term_dtype, device=device)
-    # One scatter for all layers and both slots of every edge.
-    terms.index_copy_(1, torch.cat([upper_slot, lower_slot]),
-                      torch.cat([torch.stack(in_upper_slot), torch.stack(in_lower_slot)], dim=1).to(term_dtype))
+            term.masked_fill_((topo.edge_face_count <= k).repeat(2), zero)
+        terms[k].index_copy_(0, edge_slots, term)
     diagonal = DiagonalSlots(slot=gather_rows(diagonal_slot, referenced), vertex=referenced)
     return crow.to(index_dtype), col, terms, diagonal
 
