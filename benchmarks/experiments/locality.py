@@ -181,13 +181,19 @@ def plot_error_against_extent(results, path):
     return path
 
 
-def main(argv=None):
-    """Run the experiment; returns the table rows."""
-    args_parser = parser(__doc__)
+def centre_options(description):
+    """The command line of the locality experiments: meshes, centres per seed, seeds, k."""
+    args_parser = parser(description)
     args_parser.add_argument("--meshes", nargs="+", choices=sorted(FILES) + sorted(SUBDIVIDED), default=None)
     args_parser.add_argument("--vertices", type=int, default=None, help="random centre vertices per mesh and seed")
     args_parser.add_argument("--seeds", type=int, default=None, help="random seeds 0, 1, ... (default 3, quick 1)")
     args_parser.add_argument("--k", type=int, default=None, help="eigenfunctions in v_LB")
+    return args_parser
+
+
+def main(argv=None):
+    """Run the experiment; returns the table rows."""
+    args_parser = centre_options(__doc__)
     args_parser.add_argument("--geodesic", choices=METHODS, default="exact", help="distance that defines F_in")
     args = args_parser.parse_args(argv)
     names = args.meshes or (["bunny"] if args.quick else [*FILES, "bunny-sub1"])

@@ -29,8 +29,8 @@ import scipy.stats
 import torch
 
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
-from common import command_line, markdown_table, parser, write_report  # noqa: E402
-from locality import FILES, RADIUS, REACH, SUBDIVIDED, THESIS, load, locality_errors  # noqa: E402
+from common import command_line, markdown_table, write_report  # noqa: E402
+from locality import RADIUS, REACH, SUBDIVIDED, THESIS, centre_options, load, locality_errors  # noqa: E402
 from torchflow import fields  # noqa: E402
 from torchflow.geodesic import geodesic_distance  # noqa: E402
 
@@ -80,11 +80,7 @@ def mesh_statistics(names, k):
 
 def main(argv=None):
     """Run the comparison; returns the table rows (summary rows first, then the worst centres)."""
-    args_parser = parser(__doc__)
-    args_parser.add_argument("--meshes", nargs="+", choices=sorted(FILES) + sorted(SUBDIVIDED), default=None)
-    args_parser.add_argument("--vertices", type=int, default=None, help="random centre vertices per mesh and seed")
-    args_parser.add_argument("--seeds", type=int, default=None, help="random seeds 0, 1, ... (default 3, quick 1)")
-    args_parser.add_argument("--k", type=int, default=None, help="eigenfunctions in v_LB")
+    args_parser = centre_options(__doc__)
     args_parser.add_argument("--agree", type=float, default=REACH, help=f"how far the fields agree (r_M, ≤ {REACH})")
     args_parser.add_argument("--top", type=int, default=10, help="worst centres listed per mesh")
     args_parser.add_argument("--mesh-stats", action="store_true", help="only the meshes' table (seconds)")
@@ -110,7 +106,6 @@ def main(argv=None):
     for name in names:
         mesh = load(name)
         fields.laplace_beltrami_eigenpairs(mesh, k)
-        r_M = mesh.characteristic_length
         runs = {RADIUS: [], args.agree: []}
         seeds, centres = [], []
         for seed in range(n_seeds):
