@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import trimesh.remesh
 
-from torchflow import MeshWarning, TriMesh
+from torchflow import FlowlineEscapeWarning, MeshWarning, TriMesh, flowlines
 from torchflow.metrics import error_curve
 
 REPO = Path(__file__).resolve().parents[2]
@@ -72,6 +72,14 @@ def subdivide(mesh, levels):
             warnings.simplefilter("ignore", MeshWarning)
             result.append((TriMesh(vertices, faces, dtype=mesh.dtype), torch.from_numpy(parents)))
     return result
+
+
+def quiet_flowlines(*args, **kwargs):
+    """``torchflow.flowlines`` without escape warnings: the experiments count escapes in their tables
+    (``Flowlines.escaped``) instead."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FlowlineEscapeWarning)
+        return flowlines(*args, **kwargs)
 
 
 def resample_by_arc_length(points, n, length):

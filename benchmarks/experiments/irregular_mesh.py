@@ -18,7 +18,6 @@ error of ``tracing_comparison.py``) and to the surface, both / r_M.
     python benchmarks/experiments/irregular_mesh.py --quick    # icosphere(3), k = 10, small, matplotlib
 """
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +26,9 @@ import trimesh.proximity
 from matplotlib.image import imsave
 
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
-from common import command_line, markdown_table, parser, write_report  # noqa: E402
+from common import command_line, markdown_table, parser, quiet_flowlines, write_report  # noqa: E402
 from tracing_comparison import path_errors  # noqa: E402
-from torchflow import FlowlineEscapeWarning, Tracer, TriMesh, fields, flowlines, meshes  # noqa: E402
+from torchflow import Tracer, TriMesh, fields, meshes  # noqa: E402
 from torchflow.viz import render  # noqa: E402
 
 SAMPLES = 30
@@ -70,9 +69,7 @@ def main(argv=None):
     r_M = mesh.characteristic_length
     t = 0.1 * r_M
     v = fields.random_lb_field(mesh, k=k, seed=0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FlowlineEscapeWarning)
-        flow = flowlines(mesh, v, t, SAMPLES)
+    flow = quiet_flowlines(mesh, v, t, SAMPLES)
     ours = flow.points.transpose(0, 1)  # (|V|, n, 3)
     traced = Tracer(mesh)(v, torch.arange(mesh.n_vertices), max_time=t)
     errors = path_errors(ours, traced, r_M)

@@ -22,7 +22,6 @@ within 0.05 r_M of d: there the two v_out reach the flowline.
 """
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -33,8 +32,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
-from common import command_line, curve, load_shared, markdown_table, parser, subdivide, write_report  # noqa: E402
-from torchflow import CovariantDerivative, FlowlineEscapeWarning, fields, flowlines  # noqa: E402
+from common import command_line, curve, load_shared, markdown_table, parser, quiet_flowlines, subdivide, write_report  # noqa: E402
+from torchflow import CovariantDerivative, fields  # noqa: E402
 from torchflow.fields.spectral import combine_eigenfunction_gradients, eigenfunction_gradients  # noqa: E402
 from torchflow.geodesic import METHODS, geodesic_distance  # noqa: E402
 from torchflow.metrics import sample_errors  # noqa: E402
@@ -149,9 +148,7 @@ def locality_errors(mesh, centres, k, generator, method, agree=RADIUS):
         lines = []
         for v_out in random_lb_fields(mesh, gradients, generator, 2):
             v = inner + fields.normalize(mesh, v_out, faces=outside)[0] * outside.unsqueeze(1)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", FlowlineEscapeWarning)
-                flow = flowlines(mesh, v, t, SAMPLES, operator=operator)
+            flow = quiet_flowlines(mesh, v, t, SAMPLES, operator=operator)
             lines.append(flow.points[:, centres[group]])
             escaped += int(flow.escaped[centres[group]].sum())
         errors[group] = sample_errors(lines[0], lines[1], r_M).max(0).values

@@ -24,9 +24,9 @@ import torch
 from matplotlib.image import imsave
 
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
-from common import command_line, markdown_table, parser, write_report  # noqa: E402
+from common import command_line, markdown_table, parser, quiet_flowlines, write_report  # noqa: E402
 from locality import RADIUS, REACH, extents, load, random_lb_fields  # noqa: E402
-from torchflow import CovariantDerivative, FlowlineEscapeWarning, MeshWarning, TriMesh, fields, flowlines  # noqa: E402
+from torchflow import CovariantDerivative, MeshWarning, TriMesh, fields  # noqa: E402
 from torchflow.fields.spectral import eigenfunction_gradients  # noqa: E402
 from torchflow.geodesic import geodesic_distance  # noqa: E402
 from torchflow.viz import render  # noqa: E402
@@ -54,9 +54,7 @@ def centre_flowlines(mesh, centre, ball, gradients, seed, count, operator, inner
     lines = []
     for v_out in random_lb_fields(mesh, gradients, generator, count):
         v = v_in * inner.unsqueeze(1) + fields.normalize(mesh, v_out, faces=outside)[0] * outside.unsqueeze(1)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FlowlineEscapeWarning)
-            flow = flowlines(mesh, v, 0.2 * mesh.characteristic_length, SAMPLES, operator=operator)
+        flow = quiet_flowlines(mesh, v, 0.2 * mesh.characteristic_length, SAMPLES, operator=operator)
         lines.append(flow.points[:, centre])
     return torch.stack(lines, 1)
 

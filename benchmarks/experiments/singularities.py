@@ -10,15 +10,14 @@ of the flowline from the singular vertex (it should be ~0) and the median length
     python benchmarks/experiments/singularities.py --quick   # 16×16 cells, small images
 """
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
-from common import command_line, markdown_table, parser, write_report  # noqa: E402
+from common import command_line, markdown_table, parser, quiet_flowlines, write_report  # noqa: E402
 from matplotlib.image import imsave  # noqa: E402
-from torchflow import FlowlineEscapeWarning, fields, flowlines, meshes  # noqa: E402
+from torchflow import fields, meshes  # noqa: E402
 from torchflow.viz import render  # noqa: E402
 
 
@@ -49,10 +48,8 @@ def main(argv=None):
     rows, images = [], []
     for name, raw in cases(mesh).items():
         v, _ = fields.normalize(mesh, raw)
-        with warnings.catch_warnings():
-            # The source's lines leave the square at its border: that is the field, not a blow-up.
-            warnings.simplefilter("ignore", FlowlineEscapeWarning)
-            flow = flowlines(mesh, v, t)
+        # The source's lines leave the square at its border: that is the field, not a blow-up.
+        flow = quiet_flowlines(mesh, v, t)
         lengths = flow.lengths()
         image = render(
             mesh, flow, fields.norm(mesh, v), path=args.out / f"singularity_{name}.png", camera="top", size=size,

@@ -15,7 +15,6 @@
     python benchmarks/experiments/surface_distance.py --quick  # 3 cylinders, teddy levels 0 1
 """
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +22,8 @@ import torch
 import trimesh.remesh
 
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
-from common import command_line, curve, load_shared, markdown_table, parser, write_report  # noqa: E402
-from torchflow import FlowlineEscapeWarning, TriMesh, fields, flowlines, meshes  # noqa: E402
+from common import command_line, curve, load_shared, markdown_table, parser, quiet_flowlines, write_report  # noqa: E402
+from torchflow import TriMesh, fields, meshes  # noqa: E402
 from torchflow.flow import closest_points  # noqa: E402
 from torchflow.viz.plots import plot_error_curves  # noqa: E402
 
@@ -33,13 +32,6 @@ from torchflow.viz.plots import plot_error_curves  # noqa: E402
 TEDDY_SAMPLES = 50
 #: The thesis measures the cylinders in units of their radius.
 CYLINDER_R_M = 0.5
-
-
-def quiet_flowlines(*args, **kwargs):
-    """``flowlines`` without escape warnings: escapes are counted in the tables instead."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FlowlineEscapeWarning)
-        return flowlines(*args, **kwargs)
 
 
 def cylinder_errors(sections):

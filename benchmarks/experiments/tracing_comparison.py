@@ -19,7 +19,6 @@ around its vertex, and take the error against the nearest of those paths.
 """
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +27,9 @@ import torch
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
 from common import (  # noqa: E402
     PROBES, below, command_line, curve, load_shared, markdown_table, parser, polyline_lengths,
-    resample_by_arc_length, subdivide, write_report,
+    quiet_flowlines, resample_by_arc_length, subdivide, write_report,
 )
-from torchflow import FlowlineEscapeWarning, Tracer, fields, flowlines  # noqa: E402
+from torchflow import Tracer, fields  # noqa: E402
 from torchflow.metrics import sample_errors  # noqa: E402
 from torchflow.viz.plots import plot_error_curves  # noqa: E402
 
@@ -67,9 +66,7 @@ def compare(mesh, v, seeds, t, r_M):
     """Max sample errors (S,) of the functional flowlines against the traced paths and against
     the nearest branch, timings, and the counts of paths that stopped before t."""
     start = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FlowlineEscapeWarning)
-        flow = flowlines(mesh, v, t, FLOW_SAMPLES)
+    flow = quiet_flowlines(mesh, v, t, FLOW_SAMPLES)
     flow_seconds = time.perf_counter() - start
     start = time.perf_counter()
     tracer = Tracer(mesh)

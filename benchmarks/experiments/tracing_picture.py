@@ -14,7 +14,6 @@ traced paths lie on it by construction).
     python benchmarks/experiments/tracing_picture.py --quick    # 100 seeds, k = 10, small, matplotlib
 """
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +22,10 @@ import trimesh.proximity
 from matplotlib.image import imsave
 
 sys.path[:0] = [str(Path(__file__).resolve().parents[2]), str(Path(__file__).resolve().parent)]
-from common import command_line, load_shared, markdown_table, parser, write_report  # noqa: E402
+from common import command_line, load_shared, markdown_table, parser, quiet_flowlines, write_report  # noqa: E402
 from locality_pictures import neighbourhood  # noqa: E402
 from tracing_comparison import FLOW_SAMPLES, path_errors  # noqa: E402
-from torchflow import FlowlineEscapeWarning, Tracer, fields, flowlines  # noqa: E402
+from torchflow import Tracer, fields  # noqa: E402
 from torchflow.viz import render  # noqa: E402
 
 
@@ -48,9 +47,7 @@ def main(argv=None):
     r_M = mesh.characteristic_length
     t = 0.2 * r_M
     v = fields.random_lb_field(mesh, k=k, seed=0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FlowlineEscapeWarning)
-        flow = flowlines(mesh, v, t, FLOW_SAMPLES)
+    flow = quiet_flowlines(mesh, v, t, FLOW_SAMPLES)
     tracer = Tracer(mesh)
     local, kept = neighbourhood(mesh, args.centre, args.zoom * r_M)
     rng = np.random.default_rng(0)
