@@ -256,3 +256,14 @@ def test_schrodinger_example_runs_and_matches_the_dense_exponential(tmp_path):
     exact = scipy.linalg.expm(end * A.toarray()) @ psi0
     assert np.abs(psi - exact).max() <= 1e-10 * np.abs(exact).max()
     assert abs(np.linalg.norm(psi) - 1) <= 1e-12
+
+
+@pytest.mark.parametrize("part", ["real", "imag"])
+def test_non_finite_entries_of_a_complex_csr_raise(part):
+    A = _complex_matrix(12, 3)
+    A[4, 5] = complex(float("nan"), 0.5) if part == "real" else complex(0.5, float("inf"))
+    B = torch.ones(12, dtype=torch.complex128)
+    with pytest.raises(ValueError, match="A contains NaN or inf"):
+        expm_multiply(A.to_sparse_csr(), B, 1.0)
+    with pytest.raises(ValueError, match="B contains NaN or inf"):
+        expm_multiply(_complex_matrix(12, 3), A[4].conj(), 1.0)  # a conjugated view of B

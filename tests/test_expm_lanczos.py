@@ -162,7 +162,11 @@ def test_auto_detection():
     B = torch.ones(N, dtype=torch.float64)
     cases = {
         "hermitian": [H, H.to_sparse_csr(), _sparse_symmetric(N, 6, True).to_sparse_csr()],
-        "skew-hermitian": [(-1j * H).to_sparse_csr(), 1j * _sparse_symmetric(N, 6, True)],
+        "skew-hermitian": [
+            (-1j * H).to_sparse_csr(), 1j * _sparse_symmetric(N, 6, True),
+            # both parts stored: a real skew-symmetric part plus i times a symmetric one
+            (torch.triu(H, 1) - torch.triu(H, 1).T + 1j * H).to_sparse_csr(),
+        ],
     }
     unsymmetric = H.clone()
     unsymmetric[3, 7] += 1e-12  # symmetric only up to rounding: general
@@ -171,6 +175,9 @@ def test_auto_detection():
         torch.randn(N, N, dtype=torch.float64, generator=generator), unsymmetric, unsymmetric.to_sparse_csr(),
         torch.triu(H).to_sparse_csr(),  # pattern not symmetric
         (torch.triu(H, 1) - torch.triu(H, 1).T).to_sparse_csr(),  # real skew-symmetric, real B
+        ((1 + 1j) * H).to_sparse_csr(),  # complex symmetric: a_ij = a_ji, not their conjugates
+        # Hermitian (H + iS, S skew) but for an imaginary diagonal
+        (H + 1j * (torch.triu(H, 1) - torch.triu(H, 1).T) + 1j * torch.eye(N, dtype=torch.float64)).to_sparse_csr(),
         MatrixFree(H),
     ]
     for expected, matrices in cases.items():
@@ -287,3 +294,4 @@ def test_diagonal_and_identity_matrices_take_the_lanczos_path():
         X, info = expm_multiply(A, B, TIMES, tol=1e-12, return_info=True)
         assert info.structure == "hermitian"
         assert _relative_error(X, _reference(A.to_dense(), B, TIMES)) <= 1e-11
+

@@ -33,6 +33,9 @@ _FAR_BELOW = 0.1
 _RETRY_TARGET = 0.5
 # Error / allowance below which the basis is checked after every block (see _Stepper._step).
 _CLOSE = 1e3
+# Predicted blocks to convergence up to which the next check goes straight there (see
+# _Stepper._blocks_to_next_check).
+_LAST_STRIDE = 8
 # Output times combined per basis product (see _chunks): the cost of packing the basis
 # blocks for one product, in offsets (one thread, |V| = 163842, k = 3, 44 blocks: a
 # product for 4 offsets takes 140 ms, for 30 offsets 274 ms), and the most per product.
@@ -469,7 +472,8 @@ class _Stepper:
         block_bytes = self.arnoldi.V[0].numel() * self.arnoldi.V.element_size()
         segmented = count > 1 and count * block_bytes <= _SEGMENTED_BYTES
         if segmented:
-            values = self._combine_by_segments(coefficients[:count], lengths[:count], result, outputs, kept)
+            end = None if q == count else (coefficients[-1], lengths[-1])
+            values = self._combine_by_segments(coefficients[:count], lengths[:count], result, outputs, kept, end)
         for start, stop in () if segmented else _chunks(lengths[:count]):
             size = max(lengths[start:stop])
             kept[start:stop, :size] = True
@@ -481,13 +485,13 @@ class _Stepper:
             else:
                 values = self.arnoldi.combine(block)
                 result[written] = values.to(result.dtype)
-        if q > len(outputs):
+        if q > len(outputs) and not segmented:
             kept[-1, : lengths[-1]] = True
             values = self.arnoldi.combine(coefficients[-1:, : lengths[-1]])
         dropped = torch.where(kept, 0.0, coefficients.abs()).sum(1).max() * self.spread
         return values[-1], dropped
 
-    def _combine_by_segments(self, coefficients, lengths, result, outputs, kept):
+    def _combine_by_segments(self, coefficients, lengths, result, outputs, kept, end=None):
         """The outputs of a step by basis segments, into ``result[outputs]``; returns them (working dtype).
 
         Output i needs the blocks below L_i (made nondecreasing); the segment of blocks
@@ -496,6 +500,11 @@ class _Stepper:
         them in one product); the outputs are read again per segment, which is cheap
         while they fit in the cache (``_SEGMENTED_BYTES``). On the Schrödinger example
         (15 outputs of blocks up to 128, n = 65536 complex) 33 ms against 77 ms.
+
+        ``end`` = (coefficients (m,), length): a step end that is no output, combined
+        segment by segment too while each segment is in the cache (a separate product
+        would read the whole basis from memory again: 12 ms of 128 blocks there); it
+        is then what is returned, (1, n, k).
         """
         count, m = coefficients.shape
         n, k = self.arnoldi.V.shape[1:]
@@ -507,6 +516,11 @@ class _Stepper:
         out = values.view(count, n * k)
         basis = self.arnoldi.V.view(-1, n * k)
         block = coefficients.to(self.arnoldi.dtype)
+        final = None
+        if end is not None:
+            end_coefficients, end_length = end[0].to(self.arnoldi.dtype), end[1]
+            kept[-1, :end_length] = True
+            final = torch.zeros((1, n, k), dtype=self.arnoldi.dtype, device=result.device)
         bound = 0
         for i in range(count):
             upper = max(bound, lengths[i])
@@ -515,10 +529,15 @@ class _Stepper:
                 torch.mm(block[:, :upper], basis[:upper], out=out)
             elif upper > bound:
                 out[i:].addmm_(block[i:, bound:upper], basis[bound:upper])
+            if final is not None and min(upper, end_length) > bound:
+                stop = min(upper, end_length)
+                final.view(n * k).addmv_(basis[bound:stop].T, end_coefficients[bound:stop])
             bound = upper
+        if final is not None and end_length > bound:
+            final.view(n * k).addmv_(basis[bound:end_length].T, end_coefficients[bound:end_length])
         if not direct:
             result[outputs] = values.to(result.dtype)
-        return values
+        return values if final is None else final
 
     def _fall_back(self):
         self.window = None
@@ -589,7 +608,11 @@ class _Stepper:
         While the estimate falls, the blocks still needed are extrapolated from the last two
         checks (log excess linear in m), and the next check comes after half of them: the
         error falls ever faster as the basis grows, so the straight line overestimates what
-        is left and half of it stays short of the point of convergence. The stride is at
+        is left and half of it stays short of the point of convergence. Within
+        ``_LAST_STRIDE`` blocks of the predicted point the check goes straight to it: there
+        the halving would spend a check per block or two (7 checks over the last 11
+        blocks on the Schrödinger example, each costing more than a block at m ≈ 120),
+        while an overshoot costs a few blocks at most. The stride is at
         most max(check_every, m / 4) (so an overshoot costs at most a quarter more blocks).
         Without a fall to extrapolate: every block close to the target (excess below
         1000, where the error drops by a large factor per block), else every
@@ -599,7 +622,8 @@ class _Stepper:
             return 1 if excess < _CLOSE else self.check_every
         rate = math.log(last[1] / excess) / (m - last[0])
         needed = math.log(excess) / rate
-        return int(min(max(1, needed // 2), max(self.check_every, m // 4)))
+        stride = math.ceil(needed) if needed <= _LAST_STRIDE else needed // 2
+        return int(min(max(1, stride), max(self.check_every, m // 4)))
 
     def _local_error(self, sign, step, beta):
         """Estimated error (k,) of the current basis over a step of length ``step``."""

@@ -55,7 +55,17 @@ class Operator:
         self.matvecs = 0
         self.operand_dtype = None
         self.promoted_values = None
-        self.product_matrix = product_form(A) if self.kind == "sparse" else A
+        self._product_matrix = None
+
+    @property
+    def product_matrix(self):
+        """A in the form its products use (:func:`product_form` for a CSR A), built on first use.
+
+        Lazily: a skew-Hermitian A's Lanczos recurrence applies iA instead (:meth:`rotated`).
+        """
+        if self._product_matrix is None:
+            self._product_matrix = product_form(self.A) if self.kind == "sparse" else self.A
+        return self._product_matrix
 
     def matmul(self, X):
         """A @ X for X of shape (n, k); counts one product."""
@@ -86,14 +96,15 @@ class Operator:
         if self.dtype == dtype:
             return
         if self.kind == "dense":
-            self.A = self.product_matrix = self.A.to(dtype)
+            self.A = self.A.to(dtype)
+            self._product_matrix = None
         elif self.kind == "sparse":
             # torch's CSR .to() has no backward; rebuilding from the values keeps the pattern's gradient.
             # The promoted values, not A.values(), carry the gradient: a complex CSR's values
             # view has no real part for the backward of .to() to take.
             self.promoted_values = self.A.values().to(dtype)
             self.A = csr_tensor(self.A.crow_indices(), self.A.col_indices(), self.promoted_values, self.A.shape)
-            self.product_matrix = product_form(self.A)
+            self._product_matrix = None
         else:
             self.operand_dtype = self.dtype  # applied in its own dtype (see matmul)
         self.dtype = dtype
@@ -176,8 +187,13 @@ class RotatedOperator:
         self.operator = operator
         A = operator.A
         if operator.kind == "sparse":
-            values = A.values().detach() * 1j
-            self.matrix = product_form(unchecked_csr(A.crow_indices(), A.col_indices(), values, A.shape))
+            crow, col = product_indices(A)
+            values = A.values().detach()
+            if values.is_complex():
+                # iA = −Im A + i Re A: the parts of the split taken directly, no complex multiply.
+                self.matrix = SplitComplexCSR(crow, col, -values.imag, values.real, A.shape)
+            else:
+                self.matrix = SplitComplexCSR(crow, col, torch.zeros_like(values), values, A.shape)
         elif operator.kind == "dense":
             self.matrix = A.detach() * 1j
         else:
@@ -193,35 +209,42 @@ class RotatedOperator:
         return torch.mm(self.matrix, X, out=out)
 
 
-def product_form(A):
-    """The CSR A with 32-bit indices when they fit, detached: for products only.
+def product_indices(A):
+    """(crow, col) of the CSR A, 32-bit where they fit.
 
     Sparse × dense products read an index per stored entry; 32-bit indices make them
     about 25% faster on the CPU (|V| = 163842, 3 columns: 1.9 ms instead of 2.5 ms).
-    A complex A becomes a :class:`SplitComplexCSR`.
     """
     if A.crow_indices().dtype == torch.int32 or max(A.shape[0], A.values().numel()) >= 2**31 - 1:
-        crow, col = A.crow_indices(), A.col_indices()
-    else:
-        crow, col = A.crow_indices().to(torch.int32), A.col_indices().to(torch.int32)
-    if A.values().is_complex():
-        return SplitComplexCSR(crow, col, A.values().detach(), A.shape)
-    return unchecked_csr(crow, col, A.values().detach(), A.shape)
+        return A.crow_indices(), A.col_indices()
+    return A.crow_indices().to(torch.int32), A.col_indices().to(torch.int32)
+
+
+def product_form(A):
+    """The CSR A with 32-bit indices when they fit (:func:`product_indices`), detached: for
+    products only. A complex A becomes a :class:`SplitComplexCSR`."""
+    crow, col = product_indices(A)
+    # detach() gives a strided view of the values, which has real and imaginary views.
+    values = A.values().detach()
+    if values.is_complex():
+        return SplitComplexCSR(crow, col, values.real, values.imag, A.shape)
+    return unchecked_csr(crow, col, values, A.shape)
 
 
 class SplitComplexCSR:
     """A complex CSR as two real ones, A = A_re + i A_im (a part that is all zero is left out).
+
+    ``real`` and ``imag`` are the parts' values (nnz,) on the pattern (crow, col).
 
     A X = A_re X + i A_im X, each a real sparse product with the (n, 2k) real view of X:
     torch's complex sparse × dense product is about 4× slower on the CPU (n = 65536, 5
     entries a row, one column: 9 ms against 2.3 ms for a real product with 2 columns).
     """
 
-    def __init__(self, crow, col, values, shape):
-        values = values.clone()  # the values of a CSR have no real/imaginary views
+    def __init__(self, crow, col, real, imag, shape):
         self.parts = [
             (unchecked_csr(crow, col, part.contiguous(), shape), factor)
-            for part, factor in ((values.real, 1), (values.imag, 1j))
+            for part, factor in ((real, 1), (imag, 1j))
             if bool(part.ne(0).any())
         ]
 

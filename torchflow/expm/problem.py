@@ -88,8 +88,10 @@ def _check_dtype(name, dtype):
 def _check_finite(name, values):
     if values is None or not values.numel():
         return
-    # |z| for complex: torch cannot view a complex CSR's values as real pairs.
-    if not bool(torch.isfinite(values.abs() if values.is_complex() else values).all()):
+    if values.is_complex():
+        # Both parts on the real view (no |z| pass); detach() makes a CSR's values viewable.
+        values = torch.view_as_real(values.detach().resolve_conj())
+    if not bool(torch.isfinite(values).all()):
         raise ValueError(f"{name} contains NaN or inf")
 
 

@@ -66,16 +66,25 @@ def _equals_signed_adjoint(operator, sign):
     if operator.kind == "dense":
         adjoint = A.mH if A.is_complex() else A.T
         return bool(torch.equal(A, sign * adjoint))
-    crow, col, values = A.crow_indices(), A.col_indices(), A.values()
-    values = values.to(operator.dtype)
+    # detach(): a strided view of the values, which (unlike values() itself) has a real view.
+    crow, col, values = A.crow_indices(), A.col_indices(), A.values().detach()
     if not _sample_matches(crow, col, values, sign):
         return False
     pattern = workspace.for_pattern(crow, col, lambda: TransposedPattern(crow, col, operator.n))
     if not (torch.equal(pattern.transposed_crow.to(crow.dtype), crow)
             and torch.equal(pattern.transposed_col.to(col.dtype), col)):
         return False
-    transposed = values[pattern.order]
-    return bool(torch.equal(values, sign * (transposed.conj() if values.is_complex() else transposed)))
+    # a_ij = sign·conj(a_ji) part by part on the real view: negate the transposed entries'
+    # imaginary parts (Hermitian) or real parts (skew), in place, no complex multiply.
+    if values.is_complex():
+        values = torch.view_as_real(values)
+        transposed = values.index_select(0, pattern.order)
+        transposed[:, 0 if sign < 0 else 1].neg_()
+    else:
+        transposed = values.index_select(0, pattern.order)
+        if sign < 0:
+            transposed.neg_()
+    return bool(torch.equal(values, transposed))
 
 
 def _sample_matches(crow, col, values, sign):
