@@ -246,6 +246,24 @@ def test_krylov_columns_of_very_different_scales_each_meet_tol(orth):
     assert (relative.max(1) <= ESTIMATE_FACTOR * info.error_estimates.numpy() + 1e-15).all()
 
 
+@pytest.mark.parametrize("structure", ["general", "hermitian"])
+@pytest.mark.parametrize("scale", [1e-170, 1e160])
+def test_krylov_B_whose_squared_norms_leave_the_float_range(scale, structure):
+    # ‖B‖² under- or overflows float64 (torch's norms do not rescale): the solve is linear
+    # in B, so the result is scale × exp(tA)B of the unscaled B, not zeros or NaN.
+    A = _random(300, 17)
+    A = (A + A.T) / np.sqrt(300)  # symmetric: the hermitian structure runs Lanczos
+    B = np.random.default_rng(5).standard_normal((300, 2)) * np.array([1.0, 1e-3])
+    times = np.linspace(0, 2, 5)
+    exact, maxima = _reference(A, B, times)
+    sparse = torch.tensor(A).to_sparse_csr()  # sparse: n = 300 takes Krylov, not the dense rule
+    result, info = expm_multiply(sparse, torch.tensor(B) * scale, torch.tensor(times), structure=structure,
+                                 return_info=True)
+    assert info.recurrence == ("lanczos" if structure == "hermitian" else "arnoldi")
+    relative = np.linalg.norm(result.numpy() / scale - exact, axis=1) / maxima
+    assert relative.max() <= SLACK * 1e-8
+
+
 @pytest.mark.parametrize("method", ["krylov", "taylor", "ode"])
 def test_info_counts(method):
     A = torch.tensor(_random(30, 14) / 5)

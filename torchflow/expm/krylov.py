@@ -95,6 +95,10 @@ class Arnoldi:
         self.weights = None if weights is None else weights.to(self.dtype)
         self.root_weights = None if weights is None else weights.sqrt()
         beta = self.norm(X)
+        if not bool(torch.isfinite(beta) & (beta > 0)) and bool(X.ne(0).any()):
+            # The squares under- or overflowed (torch's norms do not rescale): ‖X‖ = s‖X / s‖.
+            largest = _real(X).abs().max()
+            beta = self.norm(X / largest) * largest.to(torch.float64)
         inverse = torch.where(beta > 0, 1 / beta.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
         torch.mul(X, inverse.to(self.dtype), out=self.V[0])
         self.H.zero_()
@@ -199,9 +203,16 @@ def column_norms(X):
     Through the real view for complex X: torch's complex norm kernel is about 20× slower
     on the CPU (n = 65536: 1.7 ms against 0.07 ms).
     """
-    if X.is_complex():
-        return torch.linalg.vector_norm(torch.view_as_real(X), dim=(0, 2)).to(torch.float64)
-    return torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+    real, axes = (torch.view_as_real(X), (0, 2)) if X.is_complex() else (X, 0)
+    norms = torch.linalg.vector_norm(real, dim=axes).to(torch.float64)
+    if bool(((norms == 0) | (norms == math.inf)).any()):
+        # A zero column, or squares that under- or overflowed (torch's norms do not
+        # rescale, so 1e-170 entries have norm 0): each column by its largest entry.
+        largest = real.abs().amax(dim=axes)
+        largest = torch.where(largest > 0, largest, torch.ones_like(largest))
+        shape = (1, -1, 1) if X.is_complex() else (1, -1)
+        norms = torch.linalg.vector_norm(real / largest.view(shape), dim=axes).to(torch.float64) * largest
+    return norms
 
 
 def dots(basis, w):
