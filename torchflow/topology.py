@@ -25,6 +25,8 @@ import torch
 from scipy.sparse.csgraph import connected_components as _csgraph_components
 from scipy.sparse.csgraph import depth_first_order
 
+from . import _pages
+
 __all__ = [
     "EdgeTopology",
     "edge_topology",
@@ -116,40 +118,63 @@ def edge_topology(faces) -> EdgeTopology:
             f"{int(repeated.sum())} faces repeat a vertex index (first: {first}); "
             "remove them with torchflow.validation.repair_mesh before building the topology"
         )
-    tails = faces.reshape(-1)
-    # faces[:, [1, 2, 0]] without advanced indexing (several times slower on the CPU).
-    heads = torch.empty_like(faces)
-    heads[:, :2] = faces[:, 1:]
-    heads[:, 2] = faces[:, 0]
-    heads = heads.reshape(-1)
-    lower = torch.minimum(tails, heads)
-    upper = torch.maximum(tails, heads)
-    # One integer key per undirected edge: a single stable sort groups the half-edges by edge
-    # (ascending ids within an edge), and the edge table, counts and inverse follow from it.
-    stride = int(faces.max()) + 1 if faces.numel() else 1
-    keys, halfedges_by_edge = torch.sort(torch.add(upper, lower, alpha=stride), stable=True)
-    del lower, upper
-    is_first = torch.ones_like(keys, dtype=torch.bool)
-    torch.ne(keys[1:], keys[:-1], out=is_first[1:])
+    return _edge_table(faces)
+
+
+def _edge_table(faces: torch.Tensor) -> EdgeTopology:
+    """:func:`edge_topology` of long faces that repeat no index (checked by the caller)."""
+    n_faces, device = faces.shape[0], faces.device
+    n_halfedges = 3 * n_faces
+    # One integer key per undirected edge, lower << bits | upper: a single stable sort groups
+    # the half-edges by edge (ascending ids within an edge), and the edge table, counts and
+    # inverse follow from it; the ends come back out of the keys by a shift and a mask.
+    bits = max(int(faces.max()), 1).bit_length() if n_faces else 1
+    keys = _pages.empty((n_faces, 3), dtype=torch.long, device=device)
+    halfedge_forward = torch.empty((n_faces, 3), dtype=torch.bool, device=device)
+    # Half-edge 3f + a runs from faces[f, a] to faces[f, (a + 1) % 3]: columns 0-1 and 2 by
+    # shifted views of the faces, in place of a gathered copy of the heads.
+    for columns, tails, heads in ((slice(0, 2), faces[:, :2], faces[:, 1:]), (slice(2, 3), faces[:, 2:], faces[:, :1])):
+        key = keys[:, columns]
+        # lower * (2^bits - 1) + lower + upper, written without a second temporary.
+        torch.minimum(tails, heads, out=key).mul_((1 << bits) - 1).add_(tails).add_(heads)
+        torch.lt(tails, heads, out=halfedge_forward[:, columns])
+    sorted_keys = _pages.empty((n_halfedges,), dtype=torch.long, device=device)
+    halfedges_by_edge = _pages.empty((n_halfedges,), dtype=torch.long, device=device)
+    torch.sort(keys.view(-1), stable=True, out=(sorted_keys, halfedges_by_edge))
+    # The keys' buffer, spent, marks the first half-edge of each edge as a long: its running sum
+    # is then each sorted half-edge's edge, with no bool-to-long copy for the cumsum.
+    is_first = keys.view(-1)
+    is_first[:1] = 1
+    torch.ne(sorted_keys[1:], sorted_keys[:-1], out=is_first[1:])
     edge_start = is_first.nonzero().flatten()
-    edge_of_sorted = torch.cumsum(is_first, 0).sub_(1)
-    edge_keys = keys.index_select(0, edge_start)
-    del keys
-    counts = torch.diff(edge_start, append=edge_start.new_tensor([is_first.numel()]))
-    # The two half-edges of a two-face edge are neighbours in the sorted order.
-    twin_sorted = torch.where(is_first, halfedges_by_edge.roll(-1), halfedges_by_edge.roll(1))
-    twin_sorted.masked_fill_(counts.index_select(0, edge_of_sorted) != 2, -1)
-    face_edges = torch.empty_like(edge_of_sorted).index_copy_(0, halfedges_by_edge, edge_of_sorted)
-    twin = torch.empty_like(twin_sorted).index_copy_(0, halfedges_by_edge, twin_sorted)
-    lower_end = edge_keys // stride
+    n_edges = edge_start.numel()
+    edges = _pages.empty((n_edges, 2), dtype=torch.long, device=device)
+    lower_end, upper_end = edges.unbind(1)
+    torch.index_select(sorted_keys, 0, edge_start, out=upper_end)
+    del sorted_keys
+    torch.bitwise_right_shift(upper_end, bits, out=lower_end)
+    upper_end.bitwise_and_((1 << bits) - 1)
+    counts = torch.empty_like(edge_start)
+    torch.sub(edge_start[1:], edge_start[:-1], out=counts[:-1])
+    counts[-1:] = n_halfedges - edge_start[-1:]
+    edge_of_sorted = is_first.cumsum_(0).sub_(1)
+    face_edges = _pages.empty((n_halfedges,), dtype=torch.long, device=device).index_copy_(0, halfedges_by_edge, edge_of_sorted)
+    del keys, is_first, edge_of_sorted
+    # The two half-edges of a two-face edge are neighbours in the sorted order: each is the
+    # other's twin, two scatters over the edges rather than one over the sorted half-edges.
+    first_of_pair = edge_start[counts == 2]
+    first = halfedges_by_edge.index_select(0, first_of_pair)
+    second = halfedges_by_edge[1:].index_select(0, first_of_pair)
+    twin = _pages.empty((n_halfedges,), dtype=torch.long, device=device).fill_(-1)
+    twin.index_copy_(0, first, second).index_copy_(0, second, first)
     return EdgeTopology(
-        edges=torch.stack([lower_end, edge_keys - lower_end * stride], dim=1),
-        face_edges=face_edges.reshape(-1, 3),
+        edges=edges,
+        face_edges=face_edges.view(-1, 3),
         edge_face_count=counts,
-        halfedge_forward=(tails < heads).reshape(-1, 3),
+        halfedge_forward=halfedge_forward,
         halfedges_by_edge=halfedges_by_edge,
         edge_start=edge_start,
-        halfedge_twin=twin.reshape(-1, 3),
+        halfedge_twin=twin.view(-1, 3),
     )
 
 
@@ -427,15 +452,17 @@ def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology
     """
     twin = topo.halfedge_twin.reshape(-1)
     n_corners = twin.numel()
-    corner = torch.arange(n_corners, device=faces.device)
     has_twin = twin >= 0
     # A sentinel corner `stop`, its own successor, where a walk stays once it is over: the walks
     # move in place, and the arrays are compacted only when half of them have ended (masking
     # them at every step costs more than the steps themselves).
     stop = n_corners
-    successor = torch.full((n_corners + 1,), stop, dtype=torch.long, device=faces.device)
-    # The corner after the twin in its face: the next one, or two back from a face's last corner.
-    successor[:-1] = torch.where(has_twin, torch.where(twin % 3 == 2, twin - 2, twin + 1), stop)
+    successor = torch.empty((n_corners + 1,), dtype=torch.long, device=faces.device)
+    # The corner after the twin in its face: twin + 1, or two back from a face's last corner,
+    # as twin + 1 - 3 * (twin % 3 == 2), computed in place in one buffer.
+    step = torch.remainder(twin, 3, out=successor[:-1]).eq_(2)
+    step.mul_(-3).add_(twin).add_(1).masked_fill_(~has_twin, stop)
+    successor[-1] = stop
     # Corner a's incoming half-edge is (a + 2) % 3 of its face: no twin there begins an open fan.
     ends = has_twin.view(-1, 3)
     begins = torch.empty_like(ends)
@@ -443,13 +470,16 @@ def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology
     torch.logical_not(ends[:, :2], out=begins[:, 1:])
     vertex = faces.reshape(-1)
     valence = torch.bincount(vertex, minlength=n_vertices)
-    preference = torch.where(begins.reshape(-1), corner, corner + n_corners)
-    start = torch.full((n_vertices,), 2 * n_corners, device=faces.device).scatter_reduce(
-        0, vertex, preference, reduce="amin"
-    )
+    # Each vertex's lowest corner, or its lowest corner that begins an open fan where it has one
+    # (those are few: a second reduction over them alone).
+    corner = torch.arange(n_corners, device=faces.device)
+    start = torch.full((n_vertices,), n_corners, device=faces.device).scatter_reduce_(0, vertex, corner, reduce="amin")
+    del corner
+    opening = begins.view(-1).nonzero().flatten()
+    start_open = torch.full_like(start, n_corners).scatter_reduce_(0, vertex.index_select(0, opening), opening, reduce="amin")
+    start = torch.where(start_open < n_corners, start_open, start)
     walking = (valence > 0).nonzero().flatten()
     first = start.index_select(0, walking)
-    first = torch.where(first >= n_corners, first - n_corners, first)
     current = successor.index_select(0, first)
     length = torch.ones_like(walking)
     covered = torch.zeros_like(valence)
