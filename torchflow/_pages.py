@@ -20,8 +20,9 @@ import torch
 
 _HUGE_PAGE = 2 << 20
 _MADV_HUGEPAGE = 14
-#: Smaller buffers are left alone: a 2 MiB page at each end is lost to alignment anyway.
-MIN_BYTES = 4 * _HUGE_PAGE
+#: Smaller buffers are left alone: they need not hold one whole aligned 2 MiB page. From
+#: 4 MiB on at least one (the 8 MB int64 arrays of a mesh's 983040 half-edges hold two or three).
+MIN_BYTES = 2 * _HUGE_PAGE
 _MADVISE = None
 
 
