@@ -28,8 +28,8 @@ from typing import List, Optional, Tuple
 
 import torch
 
-from . import topology
-from ._gather import dot_rows, gather_rows
+from . import _pages, topology
+from ._gather import gather_rows
 
 __all__ = [
     "MeshError",
@@ -89,6 +89,10 @@ def _as_checked_tensors(vertices, faces) -> Tuple[torch.Tensor, torch.Tensor]:
 
 
 def _out_of_range_problem(faces: torch.Tensor, n_vertices: int) -> Optional[str]:
+    # One reduction clears the usual mesh; the masks that name the offenders only on a failure.
+    lowest, highest = torch.aminmax(faces)
+    if int(lowest) >= 0 and int(highest) < n_vertices:
+        return None
     outside = (faces < 0) | (faces >= n_vertices)
     bad_faces = outside.any(dim=1).nonzero().flatten()
     if len(bad_faces) == 0:
@@ -123,24 +127,46 @@ def _repeated_index_mask(faces: torch.Tensor) -> torch.Tensor:
     return (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
 
 
-def _bbox_diag(vertices: torch.Tensor, faces: torch.Tensor) -> float:
-    """Bounding-box diagonal of the referenced vertices with finite positions."""
-    referenced = torch.bincount(faces.reshape(-1), minlength=vertices.shape[0]) > 0
-    points = vertices.detach().double()
-    counted = (referenced & torch.isfinite(points).all(dim=1)).unsqueeze(1)
-    # Masked in place of a compaction (a copy of the points): the others are ±inf, never extremes.
-    extent = torch.where(counted, points, -math.inf).amax(0) - torch.where(counted, points, math.inf).amin(0)
+def _bbox_diag(corners: torch.Tensor) -> float:
+    """Bounding-box diagonal of the finite ones of the face corners, (3, 3F) by coordinate: of the
+    referenced vertices with finite positions."""
+    # Row by row: aminmax along a dimension is several times slower on the CPU.
+    extent = torch.stack([highest - lowest for lowest, highest in map(torch.aminmax, corners)])
     if not bool(torch.isfinite(extent).all()):
-        return float("nan")
+        counted = torch.isfinite(corners).all(dim=0)
+        # Masked in place of a compaction (a copy of the corners): the others are ±inf, never extremes.
+        extent = torch.where(counted, corners, -math.inf).amax(1) - torch.where(counted, corners, math.inf).amin(1)
+        if not bool(torch.isfinite(extent).all()):
+            return float("nan")
     return float(torch.linalg.vector_norm(extent))
 
 
-def _face_vectors(vertices: torch.Tensor, faces: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _face_vectors(vertices: torch.Tensor, faces: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
     """(F, 3) float64 each: the edges x0 − x2 and x1 − x0, and their cross product
-    (x1 − x0) × (x2 − x0), whose norm is twice the face area."""
-    x0, x1, x2 = vertices.detach().double().index_select(0, faces.reshape(-1)).view(-1, 3, 3).unbind(1)
-    from_last, to_second = x0 - x2, x1 - x0
-    return from_last, to_second, torch.linalg.cross(to_second, -from_last, dim=1)
+    (x1 − x0) × (x2 − x0), whose norm is twice the face area; and the mesh scale, :func:`_bbox_diag`.
+
+    Each on its own buffer from :func:`torchflow._pages.empty` (a mesh keeps the cross product).
+    The corners are gathered once, a coordinate at a time: gathers of single float64s (even from
+    a strided column) are several times faster than one of rows of three.
+    """
+    n_faces = faces.shape[0]
+    points = vertices.detach().double()
+
+    def buffer(*shape):
+        return _pages.empty(shape, dtype=torch.float64, device=points.device)
+
+    corners = buffer(3, 3 * n_faces)
+    for coordinate, column in zip(points.unbind(1), corners):
+        torch.index_select(coordinate, 0, faces.reshape(-1), out=column)
+    # (3, F) each: coordinate by face.
+    x0, x1, x2 = corners.view(3, n_faces, 3).unbind(2)
+    from_last, to_second, cross = buffer(n_faces, 3), buffer(n_faces, 3), buffer(n_faces, 3)
+    torch.sub(x0, x2, out=from_last.t())
+    torch.sub(x1, x0, out=to_second.t())
+    bbox_diag = _bbox_diag(corners)
+    # x2 − x0 (exactly −from_last) in the spent x1 row: the mesh's own _face_cross formula.
+    torch.linalg.cross(to_second, torch.sub(x2, x0, out=x1).t(), dim=1, out=cross)
+    return from_last, to_second, cross, bbox_diag
 
 
 def _zero_area_mask(face_cross: torch.Tensor, repeated: torch.Tensor, bbox_diag: float) -> Tuple[torch.Tensor, float, torch.Tensor]:
@@ -152,24 +178,34 @@ def _zero_area_mask(face_cross: torch.Tensor, repeated: torch.Tensor, bbox_diag:
 
 def _unit_normals(face_cross: torch.Tensor, areas: torch.Tensor) -> torch.Tensor:
     """(F, 3): face_cross / (2 * areas), the formula of ``TriMesh.face_normals`` (NaN on zero-area faces)."""
-    return face_cross / (2.0 * areas).unsqueeze(1)
+    normals = _pages.empty(face_cross.shape, dtype=face_cross.dtype, device=face_cross.device)
+    return torch.div(face_cross, (2.0 * areas).unsqueeze(1), out=normals)
 
 
 def _fold_overs(normals: torch.Tensor, topo: topology.EdgeTopology, fold_cos: float) -> Tuple[torch.Tensor, torch.Tensor]:
     """Neighbouring face pairs (K, 2) whose unit normals have cosine < fold_cos, and those cosines.
 
-    Across each half-edge to its twin (edges with exactly two faces), each pair once, lower
-    face first, in face order. Each face's normal meets its three neighbours' in place: one
-    gather of the neighbours instead of two of the pairs' faces (half the random reads).
+    Across each edge with exactly two faces, each pair once, lower face first, in face order
+    (of the pair's lower half-edge). One cosine per edge, not one per half-edge: the two
+    half-edges of such an edge are neighbours in ``halfedges_by_edge``, lower id first.
     """
-    twin = topo.halfedge_twin
+    starts = topo.edge_start[topo.edge_face_count == 2]
+    by_edge = topo.halfedges_by_edge
+    # Half-edge ids are non-negative: truncation is the floor, and cheaper.
+    face = by_edge.index_select(0, starts).div_(3, rounding_mode="trunc")
+    other = by_edge[1:].index_select(0, starts).div_(3, rounding_mode="trunc")
+    # dot_rows' sum, by coordinate into two reused buffers: gathers of single float64s are
+    # several times faster than of rows of three.
+    first, *rest = normals.unbind(1)
+    cosines = first.index_select(0, face).mul_(first.index_select(0, other))
+    own, theirs = torch.empty_like(cosines), torch.empty_like(cosines)
+    for column in rest:
+        cosines.addcmul_(torch.index_select(column, 0, face, out=own), torch.index_select(column, 0, other, out=theirs))
     # Zero-area faces have NaN normals, and NaN < fold_cos is false: they never count as
     # folds (they are reported as degenerate instead).
-    cosines = dot_rows(normals.unsqueeze(1), gather_rows(normals, twin.clamp_min(0) // 3))
-    face, corner = (cosines < fold_cos).logical_and_(twin >= 0).nonzero().unbind(1)
-    half_edge, other = 3 * face + corner, twin[face, corner]
-    once = half_edge < other
-    return torch.stack([face[once], other[once] // 3], dim=1), cosines[face[once], corner[once]]
+    folds = (cosines < fold_cos).nonzero().flatten()
+    folds = folds.index_select(0, by_edge.index_select(0, starts.index_select(0, folds)).argsort())
+    return torch.stack([face.index_select(0, folds), other.index_select(0, folds)], dim=1), cosines.index_select(0, folds)
 
 
 def _edge_faces(topo: topology.EdgeTopology, edge_ids: torch.Tensor) -> List[List[int]]:
@@ -353,12 +389,12 @@ def checked_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.
         )
     _raise_if_any(problems)
 
-    from_last, to_second, face_cross = _face_vectors(vertices, faces)
-    bbox_diag = _bbox_diag(vertices, faces)
+    from_last, to_second, face_cross, bbox_diag = _face_vectors(vertices, faces)
     range_problem = _dtype_range_problem(vertices.dtype, faces, face_cross, vertices, bbox_diag)
     _raise_if_any([range_problem] if range_problem else [])
     zero_area, threshold, areas = _zero_area_mask(face_cross, repeated, bbox_diag)
-    topo = topology.edge_topology(faces)
+    # Faces repeating an index were refused above: the table needs no second look for them.
+    topo = topology._edge_table(faces)
     nonmanifold = topology.nonmanifold_edges(faces, topology=topo)
     inconsistent = topology.inconsistent_edges(faces, topology=topo)
     problems = [_zero_area_problem(zero_area, threshold)]
@@ -515,7 +551,8 @@ def repair_mesh(
     merged = (representative != vertex_ids).nonzero().flatten()
 
     repeated = _repeated_index_mask(faces)
-    zero_area, _, _ = _zero_area_mask(_face_vectors(vertices, faces)[2], repeated, _bbox_diag(vertices, faces))
+    _, _, face_cross, bbox_diag = _face_vectors(vertices, faces)
+    zero_area, _, _ = _zero_area_mask(face_cross, repeated, bbox_diag)
     keep_face = ~(repeated | zero_area) if drop_degenerate else torch.ones_like(repeated)
     face_map = torch.full((n_faces,), -1, dtype=torch.long, device=faces.device)
     face_map[keep_face] = torch.arange(int(keep_face.sum()), device=faces.device)
@@ -648,8 +685,7 @@ def mesh_report(vertices, faces, *, fold_cos: float = -0.9) -> MeshReport:
     n_vertices = vertices.shape[0]
     _raise_if_out_of_range(faces, n_vertices)
     repeated = _repeated_index_mask(faces)
-    face_cross = _face_vectors(vertices, faces)[2]
-    bbox_diag = _bbox_diag(vertices, faces)
+    _, _, face_cross, bbox_diag = _face_vectors(vertices, faces)
     zero_area, _, areas = _zero_area_mask(face_cross, repeated, bbox_diag)
 
     proper = faces[~repeated]

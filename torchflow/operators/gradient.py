@@ -12,6 +12,7 @@ the per-face gradient and a face field v of shape (|F|, 3) matches ``v.reshape(-
 """
 import torch
 
+from .. import _pages
 from .._gather import gather_rows
 from ..sparse import face_corner_csr
 
@@ -54,9 +55,19 @@ def hat_gradients_from_edges(e1, e2, face_cross=None):
     For callers that hold them already (mesh validation gathers the corners once).
     """
     cross = torch.linalg.cross(e2, -e1) if face_cross is None else face_cross
-    w = cross / torch.linalg.vector_norm(cross, dim=1, keepdim=True).square()
-    g1, g2 = torch.linalg.cross(w, e1), torch.linalg.cross(w, e2)
-    return torch.stack([-(g1 + g2), g1, g2], dim=1)
+    if torch.is_grad_enabled() and (cross.requires_grad or e1.requires_grad or e2.requires_grad):
+        w = cross / torch.linalg.vector_norm(cross, dim=1, keepdim=True).square()
+        g1, g2 = torch.linalg.cross(w, e1), torch.linalg.cross(w, e2)
+        return torch.stack([-(g1 + g2), g1, g2], dim=1)
+    # Outside autograd, the same operations written into one buffer (on huge pages where they
+    # pay), w in corner 0's slot until ∇φ_0 replaces it: no temporaries, no stack.
+    out = _pages.empty((cross.shape[0], 3, 3), dtype=cross.dtype, device=cross.device)
+    w, g1, g2 = out.unbind(1)
+    torch.div(cross, torch.linalg.vector_norm(cross, dim=1, keepdim=True).square_(), out=w)
+    torch.linalg.cross(w, e1, out=g1)
+    torch.linalg.cross(w, e2, out=g2)
+    torch.add(g1, g2, out=w).neg_()
+    return out
 
 
 def grad(mesh):
