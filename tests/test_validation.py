@@ -295,7 +295,7 @@ def test_fold_overs_are_every_folded_neighbour_pair_once():
     expected = {
         (f, g): float(normals[f] @ normals[g]) for f, g in faces_of_edge.values() if float(normals[f] @ normals[g]) < -0.5
     }
-    pairs, cosines = _fold_overs(normals, topology.edge_topology(faces), -0.5)
+    pairs, cosines = _fold_overs(normals, topology._two_face_halfedges(topology.edge_topology(faces)), -0.5)
     found = dict(zip(map(tuple, pairs.tolist()), cosines.tolist()))
     assert len(expected) > 3 and len(found) == len(pairs)
     assert found.keys() == expected.keys()

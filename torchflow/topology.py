@@ -160,11 +160,9 @@ def _edge_table(faces: torch.Tensor) -> EdgeTopology:
     edge_of_sorted = is_first.cumsum_(0).sub_(1)
     face_edges = _pages.empty((n_halfedges,), dtype=torch.long, device=device).index_copy_(0, halfedges_by_edge, edge_of_sorted)
     del keys, is_first, edge_of_sorted
-    # The two half-edges of a two-face edge are neighbours in the sorted order: each is the
-    # other's twin, two scatters over the edges rather than one over the sorted half-edges.
-    first_of_pair = edge_start[counts == 2]
-    first = halfedges_by_edge.index_select(0, first_of_pair)
-    second = halfedges_by_edge[1:].index_select(0, first_of_pair)
+    # Each of the two half-edges of a two-face edge is the other's twin: two scatters over
+    # the edges rather than one over the sorted half-edges.
+    _, first, second = _pairs(counts, edge_start, halfedges_by_edge)
     twin = _pages.empty((n_halfedges,), dtype=torch.long, device=device).fill_(-1)
     twin.index_copy_(0, first, second).index_copy_(0, second, first)
     return EdgeTopology(
@@ -196,11 +194,25 @@ def face_adjacency(faces, *, topology: Optional[EdgeTopology] = None) -> torch.T
         ``(topology.edge_face_count == 2).nonzero()[i]``. Non-manifold edges (> 2 faces) are left
         out: their faces have no single neighbour across the edge.
     """
-    topo = _topology(faces, topology)
-    starts = topo.edge_start[topo.edge_face_count == 2]
-    first = topo.halfedges_by_edge.index_select(0, starts)
-    second = topo.halfedges_by_edge.index_select(0, starts + 1)
+    _, first, second = _two_face_halfedges(_topology(faces, topology))
     return torch.stack([first // 3, second // 3], dim=1)
+
+
+def _two_face_halfedges(topo: EdgeTopology) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The edges with exactly two faces, (P,), and their two half-edges, (P,) each, lower id first."""
+    return _pairs(topo.edge_face_count, topo.edge_start, topo.halfedges_by_edge)
+
+
+def _pairs(counts, edge_start, halfedges_by_edge) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_two_face_halfedges` from the arrays of an :class:`EdgeTopology`: the two half-edges
+    of such an edge sit next to each other in ``halfedges_by_edge``."""
+    edge_ids = (counts == 2).nonzero().flatten()
+    starts = edge_start.index_select(0, edge_ids)
+    # One buffer for both, on huge pages where they pay (see _pages).
+    first, second = _pages.empty((2, edge_ids.numel()), dtype=halfedges_by_edge.dtype, device=halfedges_by_edge.device)
+    torch.index_select(halfedges_by_edge, 0, starts, out=first)
+    torch.index_select(halfedges_by_edge[1:], 0, starts, out=second)
+    return edge_ids, first, second
 
 
 def boundary_edges(faces, *, topology: Optional[EdgeTopology] = None) -> torch.Tensor:
@@ -549,10 +561,10 @@ def inconsistent_edges(faces, *, topology: Optional[EdgeTopology] = None) -> tor
     make three faces pairwise consistent.
     """
     topo = _topology(faces, topology)
-    two_faces = (topo.edge_face_count == 2).nonzero().flatten()
-    starts = topo.edge_start.index_select(0, two_faces)
+    return _same_direction(topo, *_two_face_halfedges(topo))
+
+
+def _same_direction(topo: EdgeTopology, edge_ids, first, second) -> torch.Tensor:
+    """:func:`inconsistent_edges` from :func:`_two_face_halfedges`."""
     forward = topo.halfedge_forward.reshape(-1)
-    # The two half-edges of such an edge sit next to each other in halfedges_by_edge.
-    first = forward.index_select(0, topo.halfedges_by_edge.index_select(0, starts))
-    second = forward.index_select(0, topo.halfedges_by_edge.index_select(0, starts + 1))
-    return two_faces[first == second]
+    return edge_ids[forward.index_select(0, first) == forward.index_select(0, second)]

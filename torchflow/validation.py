@@ -120,6 +120,10 @@ def _raise_if_any(problems: List[str]) -> None:
 
 
 def _non_finite_vertices(vertices: torch.Tensor) -> torch.Tensor:
+    # A finite sum clears the usual mesh in one pass with no temporary (NaN and inf propagate;
+    # an overflowing sum only sends it to the per-vertex check).
+    if math.isfinite(float(vertices.detach().sum())):
+        return vertices.new_empty((0,), dtype=torch.long)
     return (~torch.isfinite(vertices).all(dim=1)).nonzero().flatten()
 
 
@@ -172,7 +176,7 @@ def _face_vectors(vertices: torch.Tensor, faces: torch.Tensor) -> Tuple[torch.Te
 def _zero_area_mask(face_cross: torch.Tensor, repeated: torch.Tensor, bbox_diag: float) -> Tuple[torch.Tensor, float, torch.Tensor]:
     """Faces without repeated indices whose area is <= ZERO_AREA_FACTOR * bbox_diag^2, the threshold, the areas."""
     threshold = ZERO_AREA_FACTOR * bbox_diag**2
-    area = 0.5 * torch.linalg.vector_norm(face_cross, dim=1)
+    area = torch.linalg.vector_norm(face_cross, dim=1).mul_(0.5)
     return (area <= threshold) & ~repeated, threshold, area
 
 
@@ -182,29 +186,31 @@ def _unit_normals(face_cross: torch.Tensor, areas: torch.Tensor) -> torch.Tensor
     return torch.div(face_cross, (2.0 * areas).unsqueeze(1), out=normals)
 
 
-def _fold_overs(normals: torch.Tensor, topo: topology.EdgeTopology, fold_cos: float) -> Tuple[torch.Tensor, torch.Tensor]:
+def _fold_overs(normals: torch.Tensor, two_face_halfedges, fold_cos: float) -> Tuple[torch.Tensor, torch.Tensor]:
     """Neighbouring face pairs (K, 2) whose unit normals have cosine < fold_cos, and those cosines.
 
-    Across each edge with exactly two faces, each pair once, lower face first, in face order
-    (of the pair's lower half-edge). One cosine per edge, not one per half-edge: the two
-    half-edges of such an edge are neighbours in ``halfedges_by_edge``, lower id first.
+    Across each edge with exactly two faces (``topology._two_face_halfedges``: the edges, their
+    lower and upper half-edges), each pair once, lower face first, in face order (of the pair's
+    lower half-edge): one cosine per edge, not one per half-edge.
     """
-    starts = topo.edge_start[topo.edge_face_count == 2]
-    by_edge = topo.halfedges_by_edge
+    _, lower, upper = two_face_halfedges
+    # Two work buffers, for the faces and for the cosines and gathered normals, on huge pages
+    # where they pay: a fresh buffer per array costs its page faults again at every call.
+    face, other = _pages.empty((2, lower.numel()), dtype=lower.dtype, device=lower.device)
+    cosines, own, theirs = _pages.empty((3, lower.numel()), dtype=normals.dtype, device=normals.device)
     # Half-edge ids are non-negative: truncation is the floor, and cheaper.
-    face = by_edge.index_select(0, starts).div_(3, rounding_mode="trunc")
-    other = by_edge[1:].index_select(0, starts).div_(3, rounding_mode="trunc")
-    # dot_rows' sum, by coordinate into two reused buffers: gathers of single float64s are
-    # several times faster than of rows of three.
+    torch.div(lower, 3, rounding_mode="trunc", out=face)
+    torch.div(upper, 3, rounding_mode="trunc", out=other)
+    # dot_rows' sum, by coordinate: gathers of single float64s are several times faster than
+    # of rows of three.
     first, *rest = normals.unbind(1)
-    cosines = first.index_select(0, face).mul_(first.index_select(0, other))
-    own, theirs = torch.empty_like(cosines), torch.empty_like(cosines)
+    torch.mul(torch.index_select(first, 0, face, out=own), torch.index_select(first, 0, other, out=theirs), out=cosines)
     for column in rest:
         cosines.addcmul_(torch.index_select(column, 0, face, out=own), torch.index_select(column, 0, other, out=theirs))
     # Zero-area faces have NaN normals, and NaN < fold_cos is false: they never count as
     # folds (they are reported as degenerate instead).
     folds = (cosines < fold_cos).nonzero().flatten()
-    folds = folds.index_select(0, by_edge.index_select(0, starts.index_select(0, folds)).argsort())
+    folds = folds.index_select(0, lower.index_select(0, folds).argsort())
     return torch.stack([face.index_select(0, folds), other.index_select(0, folds)], dim=1), cosines.index_select(0, folds)
 
 
@@ -396,7 +402,9 @@ def checked_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.
     # Faces repeating an index were refused above: the table needs no second look for them.
     topo = topology._edge_table(faces)
     nonmanifold = topology.nonmanifold_edges(faces, topology=topo)
-    inconsistent = topology.inconsistent_edges(faces, topology=topo)
+    # Shared by the orientation check and the fold-overs.
+    two_face_halfedges = topology._two_face_halfedges(topo)
+    inconsistent = topology._same_direction(topo, *two_face_halfedges)
     problems = [_zero_area_problem(zero_area, threshold)]
     if len(nonmanifold):
         problems.append(
@@ -412,7 +420,7 @@ def checked_mesh(vertices, faces, *, strict: bool = False, fold_cos: float = -0.
     _raise_if_any([problem for problem in problems if problem])
 
     normals = _unit_normals(face_cross, areas)
-    pairs, cosines = _fold_overs(normals, topo, fold_cos)
+    pairs, cosines = _fold_overs(normals, two_face_halfedges, fold_cos)
     cautions = [
         caution
         for caution in (
@@ -696,7 +704,7 @@ def mesh_report(vertices, faces, *, fold_cos: float = -0.9) -> MeshReport:
     n_nonmanifold_edges = len(topology.nonmanifold_edges(proper, topology=topo))
     n_nonmanifold_vertices = len(topology.nonmanifold_vertices(proper, n_vertices, topology=topo))
     n_inconsistent = len(topology.inconsistent_edges(proper, topology=topo))
-    folds, _ = _fold_overs(_unit_normals(face_cross, areas)[~repeated], topo, fold_cos)
+    folds, _ = _fold_overs(_unit_normals(face_cross, areas)[~repeated], topology._two_face_halfedges(topo), fold_cos)
 
     genus = None
     if not (n_nonmanifold_edges or n_nonmanifold_vertices or n_inconsistent or bool(repeated.any())):
