@@ -65,6 +65,17 @@ def test_non_finite_positions():
         check_mesh(vertices, TETRA_FACES)
 
 
+def test_finite_positions_whose_sum_overflows_are_not_reported_as_non_finite():
+    """The one-sum shortcut of the finiteness check only sends such meshes to the per-vertex check."""
+    from torchflow.validation import _non_finite_vertices
+
+    vertices = TETRA_VERTICES * 1e308
+    assert not torch.isfinite(vertices.sum())
+    assert len(_non_finite_vertices(vertices)) == 0
+    vertices[1, 2] = float("-inf")
+    assert _non_finite_vertices(vertices).tolist() == [1]
+
+
 def test_indices_out_of_range():
     faces = torch.tensor([[0, 2, 1], [0, 1, 7], [-1, 3, 2], [1, 2, 3]])
     expected = re.escape("faces reference vertex indices out of range [0, 4): 2 faces, first: face 1 (index 7), face 2 (index -1)")
