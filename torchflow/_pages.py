@@ -21,8 +21,8 @@ import torch
 
 _HUGE_PAGE = 2 << 20
 _MADV_HUGEPAGE = 14
-#: Smaller buffers are left alone: they need not hold one whole aligned 2 MiB page. From
-#: 4 MiB on at least one (the 8 MB int64 arrays of a mesh's 983040 half-edges hold two or three).
+#: Smaller buffers are left alone: their partial last page (on 4 KiB pages) would be most of
+#: them. From 4 MiB on (the 8 MB int64 arrays of a mesh's 983040 half-edges) it is at most half.
 MIN_BYTES = 2 * _HUGE_PAGE
 _MADVISE = None
 
@@ -55,7 +55,7 @@ def empty(shape, *, dtype, device):
     """
     device = torch.device(device)
     numel = math.prod((shape,) if isinstance(shape, int) else shape)
-    size = numel * torch.empty((), dtype=dtype).element_size()
+    size = numel * dtype.itemsize
     madvise = _madvise() if device.type == "cpu" and size >= MIN_BYTES else None
     if madvise is None:
         return torch.empty(shape, dtype=dtype, device=device)
