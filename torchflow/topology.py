@@ -469,7 +469,7 @@ def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology
     # move in place, and the arrays are compacted only when half of them have ended (masking
     # them at every step costs more than the steps themselves).
     stop = n_corners
-    successor = torch.empty((n_corners + 1,), dtype=torch.long, device=faces.device)
+    successor = _pages.empty((n_corners + 1,), dtype=torch.long, device=faces.device)
     # The corner after the twin in its face: twin + 1, or two back from a face's last corner,
     # as twin + 1 - 3 * (twin % 3 == 2), computed in place in one buffer.
     step = torch.remainder(twin, 3, out=successor[:-1]).eq_(2)
@@ -484,7 +484,7 @@ def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology
     valence = torch.bincount(vertex, minlength=n_vertices)
     # Each vertex's lowest corner, or its lowest corner that begins an open fan where it has one
     # (those are few: a second reduction over them alone).
-    corner = torch.arange(n_corners, device=faces.device)
+    corner = torch.arange(n_corners, out=_pages.empty((n_corners,), dtype=torch.long, device=faces.device))
     start = torch.full((n_vertices,), n_corners, device=faces.device).scatter_reduce_(0, vertex, corner, reduce="amin")
     del corner
     opening = begins.view(-1).nonzero().flatten()
@@ -493,22 +493,28 @@ def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology
     walking = (valence > 0).nonzero().flatten()
     first = start.index_select(0, walking)
     current = successor.index_select(0, first)
+    # Steps go back and forth between two buffers, and `moving` is a long so that adding it
+    # converts nothing: at millions of vertices a fresh array per step is paid in page faults.
+    following = torch.empty_like(current)
+    moving = torch.empty_like(current)
     length = torch.ones_like(walking)
     covered = torch.zeros_like(valence)
     while True:
         # A closed fan's walk is over when it is back at its first corner, an open one at its end.
         current.masked_fill_(current == first, stop)
-        moving = current != stop
+        torch.ne(current, stop, out=moving)
         count = int(moving.sum())
         if count == 0:
             covered.index_copy_(0, walking, length)
             break
         if count <= walking.numel() // 2:
-            covered.index_copy_(0, walking[~moving], length[~moving])
-            walking, first, length, current = walking[moving], first[moving], length[moving] + 1, current[moving]
+            keep = moving.bool()
+            covered.index_copy_(0, walking[~keep], length[~keep])
+            walking, first, length, current = walking[keep], first[keep], length[keep] + 1, current[keep]
+            following, moving = torch.empty_like(current), torch.empty_like(current)
         else:
             length += moving
-        current = successor.index_select(0, current)
+        current, following = torch.index_select(successor, 0, current, out=following), current
     fans = (valence > 0).long()
     pinched = ((covered != valence) & (valence > 0)).nonzero().flatten()
     if pinched.numel():

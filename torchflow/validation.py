@@ -150,17 +150,19 @@ def _face_vectors(vertices: torch.Tensor, faces: torch.Tensor) -> Tuple[torch.Te
     (x1 − x0) × (x2 − x0), whose norm is twice the face area; and the mesh scale, :func:`_bbox_diag`.
 
     Each on its own buffer from :func:`torchflow._pages.empty` (a mesh keeps the cross product).
-    The corners are gathered once, a coordinate at a time: gathers of single float64s (even from
-    a strided column) are several times faster than one of rows of three.
+    The corners are gathered once, a coordinate at a time from a (3, V) copy of the positions:
+    at millions of vertices three gathers from separate coordinate arrays take half the time of
+    one of rows of three (fewer cache misses), and the (3, 3F) corners serve the bounding box's
+    row-wise reductions.
     """
     n_faces = faces.shape[0]
-    points = vertices.detach().double()
+    points = vertices.detach().t().double().contiguous()
 
     def buffer(*shape):
-        return _pages.empty(shape, dtype=torch.float64, device=points.device)
+        return _pages.empty(shape, dtype=torch.float64, device=vertices.device)
 
     corners = buffer(3, 3 * n_faces)
-    for coordinate, column in zip(points.unbind(1), corners):
+    for coordinate, column in zip(points, corners):
         torch.index_select(coordinate, 0, faces.reshape(-1), out=column)
     # (3, F) each: coordinate by face.
     x0, x1, x2 = corners.view(3, n_faces, 3).unbind(2)
@@ -201,8 +203,7 @@ def _fold_overs(normals: torch.Tensor, two_face_halfedges, fold_cos: float) -> T
     # Half-edge ids are non-negative: truncation is the floor, and cheaper.
     torch.div(lower, 3, rounding_mode="trunc", out=face)
     torch.div(upper, 3, rounding_mode="trunc", out=other)
-    # dot_rows' sum, by coordinate: gathers of single float64s are several times faster than
-    # of rows of three.
+    # dot_rows' sum, a coordinate at a time into the work buffers: no (P, 3) gathers.
     first, *rest = normals.unbind(1)
     torch.mul(torch.index_select(first, 0, face, out=own), torch.index_select(first, 0, other, out=theirs), out=cosines)
     for column in rest:
