@@ -47,15 +47,3 @@ def test_a_large_buffer_takes_far_fewer_page_faults_than_4k_pages():
         pytest.skip("the kernel had no free huge page and fell back to 4 KiB pages")
     # 16384 faults on 4 KiB pages; on 2 MiB pages 32 plus the unaligned ends.
     assert faults < size // 4096 // 4, faults
-
-
-@pytest.mark.parametrize("dtype", [torch.bool, torch.int64, torch.complex128])
-def test_a_large_buffer_starts_on_a_huge_page_boundary_where_huge_pages_are_asked_for(dtype):
-    shape = (3, _pages.MIN_BYTES // 3 + 5)
-    buffer = _pages.empty(shape, dtype=dtype, device="cpu")
-    assert buffer.shape == shape and buffer.dtype == dtype and buffer.is_contiguous()
-    if _pages._madvise() is not None:
-        assert buffer.data_ptr() % _pages._HUGE_PAGE == 0
-    buffer.fill_(1)
-    assert bool((buffer == 1).all())
-    assert _pages.empty(_pages.MIN_BYTES, dtype=torch.uint8, device="cpu").shape == (_pages.MIN_BYTES,)

@@ -14,16 +14,14 @@ The advice concerns the buffer alone: no process-wide setting changes. Anywhere 
 ``torch.empty``.
 """
 import ctypes
-import math
 import sys
 
 import torch
 
 _HUGE_PAGE = 2 << 20
 _MADV_HUGEPAGE = 14
-#: Smaller buffers are left alone: their partial last page (on 4 KiB pages) would be most of
-#: them. From 4 MiB on (the 8 MB int64 arrays of a mesh's 983040 half-edges) it is at most half.
-MIN_BYTES = 2 * _HUGE_PAGE
+#: Smaller buffers are left alone: a 2 MiB page at each end is lost to alignment anyway.
+MIN_BYTES = 4 * _HUGE_PAGE
 _MADVISE = None
 
 
@@ -47,22 +45,17 @@ def _madvise():
 
 
 def empty(shape, *, dtype, device):
-    """``torch.empty(shape, dtype=dtype, device=device)``, on huge pages where that pays (see the module).
-
-    The buffer starts on a 2 MiB boundary of a slightly larger allocation, so that all of it
-    but a partial last page is huge: the slack before it is never touched (it costs no memory),
-    and the 4 KiB faults of an unaligned head (about 400 for an 8 MB buffer) are gone.
-    """
-    device = torch.device(device)
-    numel = math.prod((shape,) if isinstance(shape, int) else shape)
-    size = numel * dtype.itemsize
-    madvise = _madvise() if device.type == "cpu" and size >= MIN_BYTES else None
-    if madvise is None:
-        return torch.empty(shape, dtype=dtype, device=device)
-    raw = torch.empty(size + _HUGE_PAGE, dtype=torch.uint8, device=device)
-    offset = -raw.data_ptr() % _HUGE_PAGE
-    first = raw.data_ptr() + offset
-    last = (raw.data_ptr() + raw.numel()) // _HUGE_PAGE * _HUGE_PAGE
-    # Advice only: a refusal (an old kernel, a locked-down container) leaves 4 KiB pages.
-    madvise(first, last - first, _MADV_HUGEPAGE)
-    return raw[offset : offset + size].view(dtype).view(shape)
+    """``torch.empty(shape, dtype=dtype, device=device)``, on huge pages where that pays (see the module)."""
+    tensor = torch.empty(shape, dtype=dtype, device=device)
+    size = tensor.numel() * tensor.element_size()
+    if tensor.device.type != "cpu" or size < MIN_BYTES:
+        return tensor
+    madvise = _madvise()
+    if madvise is not None:
+        start = tensor.data_ptr()
+        first = -(-start // _HUGE_PAGE) * _HUGE_PAGE
+        last = (start + size) // _HUGE_PAGE * _HUGE_PAGE
+        if last > first:
+            # Advice only: a refusal (an old kernel, a locked-down container) leaves 4 KiB pages.
+            madvise(first, last - first, _MADV_HUGEPAGE)
+    return tensor
