@@ -33,9 +33,6 @@ _FAR_BELOW = 0.1
 _RETRY_TARGET = 0.5
 # Error / allowance below which the basis is checked after every block (see _Stepper._step).
 _CLOSE = 1e3
-# Predicted blocks to convergence up to which the next check goes straight there (see
-# _Stepper._blocks_to_next_check).
-_LAST_STRIDE = 8
 # Output times combined per basis product (see _chunks): the cost of packing the basis
 # blocks for one product, in offsets (one thread, |V| = 163842, k = 3, 44 blocks: a
 # product for 4 offsets takes 140 ms, for 30 offsets 274 ms), and the most per product.
@@ -619,11 +616,10 @@ class _Stepper:
         While the estimate falls, the blocks still needed are extrapolated from the last two
         checks (log excess linear in m), and the next check comes after half of them: the
         error falls ever faster as the basis grows, so the straight line overestimates what
-        is left and half of it stays short of the point of convergence. Within
-        ``_LAST_STRIDE`` blocks of the predicted point the check goes straight to it: there
-        the halving would spend a check per block or two (7 checks over the last 11
-        blocks on the Schrödinger example, each costing more than a block at m ≈ 120),
-        while an overshoot costs a few blocks at most. The stride is at
+        is left and half of it stays short of the point of convergence. (Going straight to
+        the predicted point once it is a few blocks away saves 3 of the Schrödinger
+        example's 41 checks, but overshoots by 2 blocks on D_v at |V| = 163842, whose
+        blocks cost ten times its checks.) The stride is at
         most max(check_every, m / 4) (so an overshoot costs at most a quarter more blocks).
         Without a fall to extrapolate: every block close to the target (excess below
         1000, where the error drops by a large factor per block), else every
@@ -633,8 +629,7 @@ class _Stepper:
             return 1 if excess < _CLOSE else self.check_every
         rate = math.log(last[1] / excess) / (m - last[0])
         needed = math.log(excess) / rate
-        stride = math.ceil(needed) if needed <= _LAST_STRIDE else needed // 2
-        return int(min(max(1, stride), max(self.check_every, m // 4)))
+        return int(min(max(1, needed // 2), max(self.check_every, m // 4)))
 
     def _local_error(self, sign, step, beta):
         """Estimated error (k,) of the current basis over a step of length ``step``."""
