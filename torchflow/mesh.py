@@ -312,15 +312,22 @@ class TriMesh:
         plain mean on closed manifold meshes): Σ_e c_e |e| / Σ_e c_e over the edges e at the
         vertex, c_e the number of faces of e.
         """
-        edges = self.edges
-        ends = gather_rows(self.vertices.detach(), edges)
+        lower, upper = self.edges.t().contiguous()
         weights = self.edge_topology.edge_face_count.to(self.dtype)
-        weighted = torch.linalg.vector_norm(ends[:, 1] - ends[:, 0], dim=1) * weights
-        del ends
-        flat = edges.T.reshape(-1)
-        zeros = torch.zeros(self.n_vertices, dtype=self.dtype, device=self.device)
-        total = zeros.index_add(0, flat, weighted.repeat(2))
-        count = zeros.index_add(0, flat, weights.repeat(2))
+        # A coordinate at a time into three (|E|,) buffers: no (|E|, 2, 3) gather of the ends,
+        # whose fresh pages cost more than the arithmetic.
+        squares, head, tail = torch.empty((3, len(weights)), dtype=self.dtype, device=self.device)
+        squares.zero_()
+        for coordinate in self.vertices.detach().t().contiguous():
+            torch.index_select(coordinate, 0, upper, out=head)
+            head.sub_(torch.index_select(coordinate, 0, lower, out=tail))
+            squares.addcmul_(head, head)
+        weighted = squares.sqrt_().mul_(weights)
+        total = torch.zeros(self.n_vertices, dtype=self.dtype, device=self.device)
+        count = torch.zeros_like(total)
+        for ends in (lower, upper):
+            total.index_add_(0, ends, weighted)
+            count.index_add_(0, ends, weights)
         return total / count.clamp_min(1)
 
     @derived
