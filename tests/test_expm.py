@@ -246,22 +246,41 @@ def test_krylov_columns_of_very_different_scales_each_meet_tol(orth):
     assert (relative.max(1) <= ESTIMATE_FACTOR * info.error_estimates.numpy() + 1e-15).all()
 
 
-@pytest.mark.parametrize("structure", ["general", "hermitian"])
-@pytest.mark.parametrize("scale", [1e-170, 1e160])
-def test_krylov_B_whose_squared_norms_leave_the_float_range(scale, structure):
-    # ‖B‖² under- or overflows float64 (torch's norms do not rescale): the solve is linear
-    # in B, so the result is scale × exp(tA)B of the unscaled B, not zeros or NaN.
+@pytest.mark.parametrize("method, options", [
+    ("krylov", {"structure": "general"}), ("krylov", {"structure": "hermitian"}),
+    ("taylor", {}), ("ode", {}), ("dense", {}),
+])
+@pytest.mark.parametrize("dtype, scale", [
+    (torch.float64, 1e-170), (torch.float64, 1e160), (torch.float64, 1e-310),
+    (torch.float32, 1e-25), (torch.float32, 1e25), (torch.float32, 1e-40),
+])
+def test_B_whose_squared_norms_leave_the_float_range(dtype, scale, method, options):
+    # ‖B‖² under- or overflows the dtype (torch's norms do not rescale), or B is subnormal
+    # (so is every tolerance relative to it): the solve is linear in B, so the result is
+    # scale × exp(tA)B of the unscaled B, not zeros, NaN or an early stop.
     A = _random(300, 17)
     A = (A + A.T) / np.sqrt(300)  # symmetric: the hermitian structure runs Lanczos
     B = np.random.default_rng(5).standard_normal((300, 2)) * np.array([1.0, 1e-3])
     times = np.linspace(0, 2, 5)
     exact, maxima = _reference(A, B, times)
-    sparse = torch.tensor(A).to_sparse_csr()  # sparse: n = 300 takes Krylov, not the dense rule
-    result, info = expm_multiply(sparse, torch.tensor(B) * scale, torch.tensor(times), structure=structure,
-                                 return_info=True)
-    assert info.recurrence == ("lanczos" if structure == "hermitian" else "arnoldi")
-    relative = np.linalg.norm(result.numpy() / scale - exact, axis=1) / maxima
-    assert relative.max() <= SLACK * 1e-8
+    sparse = torch.tensor(A, dtype=dtype).to_sparse_csr()  # sparse: n = 300 takes Krylov, not the dense rule
+    arguments = (sparse, torch.tensor(B, dtype=dtype) * scale, torch.tensor(times, dtype=dtype))
+    subnormal = scale < torch.finfo(dtype).tiny
+    if method == "ode" and dtype == torch.float32 and subnormal:
+        # atol = rtol·max|B| underflows float32: torchdiffeq's step size collapses, and says so.
+        with pytest.raises(RuntimeError, match="torchdiffeq"):
+            expm_multiply(*arguments, method=method, **options)
+        return
+    result, info = expm_multiply(*arguments, method=method, return_info=True, **options)
+    if method == "krylov":
+        assert info.recurrence == ("lanczos" if options["structure"] == "hermitian" else "arnoldi")
+    relative = np.linalg.norm(result.double().numpy() / scale - exact, axis=1) / maxima
+    tol = 1e-8 if dtype == torch.float64 else 1e-5
+    # A subnormal column keeps only the digits above the smallest subnormal, in B as in
+    # the result: 1e-3 × 1e-40 in float32 is 70 times 1.4e-45, two digits.
+    finfo = torch.finfo(dtype)
+    resolution = finfo.tiny * finfo.eps / (scale * np.abs(B).max(axis=0))
+    assert (relative <= SLACK * np.maximum(tol, 10 * resolution)).all()
 
 
 @pytest.mark.parametrize("method", ["krylov", "taylor", "ode"])

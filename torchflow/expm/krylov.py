@@ -21,6 +21,7 @@ import torch
 from . import workspace
 from .info import ExpmInfo
 from .memory import basis_size
+from .norms import _real, column_norms
 
 ORTHOGONALIZATIONS = ("auto", "full", "incomplete")
 
@@ -92,12 +93,20 @@ class Arnoldi:
         self.weights = None if weights is None else weights.to(self.dtype)
         self.root_weights = None if weights is None else weights.sqrt()
         beta = self.norm(X)
+        largest = None
         if not bool(torch.isfinite(beta) & (beta > 0)) and bool(X.ne(0).any()):
             # The squares under- or overflowed (torch's norms do not rescale): ‖X‖ = s‖X / s‖.
             largest = _real(X).abs().max()
             beta = self.norm(X / largest) * largest.to(torch.float64)
-        inverse = torch.where(beta > 0, 1 / beta.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
-        torch.mul(X, inverse.to(self.dtype), out=self.V[0])
+        limits = torch.finfo(self.dtype)
+        if bool(beta > 0) and not 1 / limits.max <= float(beta) <= 1 / limits.tiny:
+            # 1/β would overflow or underflow the working dtype (a B of subnormal or huge
+            # entries): X / max|X| first, then by β / max|X|, which lies in [1, √(nk)].
+            largest = _real(X).abs().max() if largest is None else largest
+            torch.div(X, largest, out=self.V[0]).div_((beta / largest.to(torch.float64)).to(self.dtype))
+        else:
+            inverse = torch.where(beta > 0, 1 / beta.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
+            torch.mul(X, inverse.to(self.dtype), out=self.V[0])
         self.H.zero_()
         self.size = 0
         self.broken = beta == 0
@@ -187,29 +196,6 @@ class Arnoldi:
             return (coefficients.to(self.dtype) @ basis).view(q, n, k)
         torch.mm(coefficients.to(self.dtype), basis, out=out.view(q, n * k))
         return out
-
-
-def _real(X):
-    """The real view of X (its real and imaginary parts as a last axis of 2), or X if real."""
-    return torch.view_as_real(X) if X.is_complex() else X
-
-
-def column_norms(X):
-    """‖X_c‖ (k,) float64 of the columns of an (n, k) block.
-
-    Through the real view for complex X: torch's complex norm kernel is about 20× slower
-    on the CPU (n = 65536: 1.7 ms against 0.07 ms).
-    """
-    real, axes = (torch.view_as_real(X), (0, 2)) if X.is_complex() else (X, 0)
-    norms = torch.linalg.vector_norm(real, dim=axes).to(torch.float64)
-    if bool(((norms == 0) | (norms == math.inf)).any()):
-        # A zero column, or squares that under- or overflowed (torch's norms do not
-        # rescale, so 1e-170 entries have norm 0): each column by its largest entry.
-        largest = real.abs().amax(dim=axes)
-        largest = torch.where(largest > 0, largest, torch.ones_like(largest))
-        shape = (1, -1, 1) if X.is_complex() else (1, -1)
-        norms = torch.linalg.vector_norm(real / largest.view(shape), dim=axes).to(torch.float64) * largest
-    return norms
 
 
 def dots(basis, w):
@@ -434,7 +420,7 @@ class _Stepper:
             rounding = cancellation + _EPS64 * step * arnoldi.hessenberg_norm() * mass * self.spread
             accumulated = accumulated + local_error + rounding + dropped
             reference = torch.maximum(reference, column_norms(X))
-            estimates[outputs] = float((accumulated / reference.clamp_min(torch.finfo(torch.float64).tiny)).max())
+            estimates[outputs] = float((accumulated / torch.where(reference > 0, reference, 1.0)).max())
             position = count
             tau = length if final else tau + step
 
@@ -638,5 +624,6 @@ class _Stepper:
     @staticmethod
     def _excess(local_error, allowance):
         """max over columns of error / allowance (0 for columns with nothing to resolve)."""
-        ratio = torch.where(allowance > 0, local_error / allowance.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
+        # Not clamped to the smallest normal float: a subnormal B has subnormal allowances.
+        ratio = torch.where(allowance > 0, local_error / torch.where(allowance > 0, allowance, 1.0), 0.0)
         return float(ratio.max())

@@ -23,6 +23,7 @@ import math
 import torch
 
 from .info import ExpmInfo
+from .norms import column_norms
 
 MAX_DEGREE = 55
 # Degrees beyond m + 1 kept in the backward-error series: enough for θ up to ~40.
@@ -130,7 +131,7 @@ def expm_multiply_taylor(problem, tol, *, max_degree=MAX_DEGREE):
     info = ExpmInfo("taylor", tol)
     for sweep in problem.sweeps:
         X = problem.B
-        reference = torch.linalg.vector_norm(X, dim=0).to(torch.float64)
+        reference = column_norms(X)
         accumulated = torch.zeros_like(reference)
         previous = 0.0
         for time, index in zip(sweep.times, sweep.indices):
@@ -143,25 +144,25 @@ def expm_multiply_taylor(problem, tol, *, max_degree=MAX_DEGREE):
             for _ in range(substeps):
                 F = X
                 term = X
-                last = torch.linalg.vector_norm(term, dim=0).to(torch.float64)
+                last = column_norms(term)
                 largest_term = last.clone()
                 truncation = torch.zeros_like(last)  # stays 0 for a zero step (degree 0)
                 for j in range(1, degree + 1):
                     term = (h / j) * (operator.matmul(term) - shift * term)
                     F = F + term
-                    current = torch.linalg.vector_norm(term, dim=0).to(torch.float64)
+                    current = column_norms(term)
                     largest_term = torch.maximum(largest_term, current)
                     truncation = last + current
-                    size = torch.linalg.vector_norm(F, dim=0).to(torch.float64)
+                    size = column_norms(F)
                     if bool((truncation <= substep_tol / substeps * size).all()):
                         break
                     last = current
                 X = growth * F
                 info.accepted_steps += 1
                 accumulated += growth.abs().to(torch.float64) * (truncation + eps * largest_term)
-                reference = torch.maximum(reference, torch.linalg.vector_norm(X, dim=0).to(torch.float64))
+                reference = torch.maximum(reference, column_norms(X))
             result[index] = X
-            estimates[index] = float((accumulated / reference.clamp_min(torch.finfo(torch.float64).tiny)).max())
+            estimates[index] = float((accumulated / torch.where(reference > 0, reference, 1.0)).max())
     info.matvecs = operator.matvecs
     info.error_estimates = estimates
     info.error_estimate = float(estimates.max()) if len(estimates) else 0.0
