@@ -23,7 +23,7 @@ import math
 import torch
 
 from .info import ExpmInfo
-from .norms import column_norms
+from .norms import column_norms, in_float_range
 
 MAX_DEGREE = 55
 # Degrees beyond m + 1 kept in the backward-error series: enough for θ up to ~40.
@@ -129,6 +129,9 @@ def expm_multiply_taylor(problem, tol, *, max_degree=MAX_DEGREE):
     result = problem.new_result()
     estimates = torch.zeros(len(problem.times), dtype=torch.float64)
     info = ExpmInfo("taylor", tol)
+    # The terms' norms are summed as they are (no rescaling pass, no host sync each) where
+    # B's own are in the float range: terms whose squares then underflow are negligible.
+    rescale = not in_float_range(problem.B)
     for sweep in problem.sweeps:
         X = problem.B
         reference = column_norms(X)
@@ -144,16 +147,16 @@ def expm_multiply_taylor(problem, tol, *, max_degree=MAX_DEGREE):
             for _ in range(substeps):
                 F = X
                 term = X
-                last = column_norms(term)
+                last = column_norms(term, rescale)
                 largest_term = last.clone()
                 truncation = torch.zeros_like(last)  # stays 0 for a zero step (degree 0)
                 for j in range(1, degree + 1):
                     term = (h / j) * (operator.matmul(term) - shift * term)
                     F = F + term
-                    current = column_norms(term)
+                    current = column_norms(term, rescale)
                     largest_term = torch.maximum(largest_term, current)
                     truncation = last + current
-                    size = column_norms(F)
+                    size = column_norms(F, rescale)
                     if bool((truncation <= substep_tol / substeps * size).all()):
                         break
                     last = current
