@@ -33,8 +33,9 @@ from . import _pages, time_grid
 from .operators import CovariantDerivative
 
 
-#: Samples × coordinates per block of the escape check: a few MB, cache-sized.
-_ESCAPE_BLOCK_ELEMENTS = 2**17
+#: Samples × coordinates per block of the escape check: 2 MB of float64, L3-sized (at 163842
+#: vertices, 30 samples, two threads: 12.5 ms a check against 14.3 ms for 2**17, 13.3 for 2**19).
+_ESCAPE_BLOCK_ELEMENTS = 2**18
 
 
 class FlowlineEscapeWarning(UserWarning):
