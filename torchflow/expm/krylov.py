@@ -21,7 +21,7 @@ import torch
 from . import workspace
 from .info import ExpmInfo
 from .memory import basis_size
-from .norms import _real, column_norms
+from .norms import column_norms, real_view
 
 ORTHOGONALIZATIONS = ("auto", "full", "incomplete")
 
@@ -96,13 +96,13 @@ class Arnoldi:
         largest = None
         if not bool(torch.isfinite(beta) & (beta > 0)) and bool(X.ne(0).any()):
             # The squares under- or overflowed (torch's norms do not rescale): ‖X‖ = s‖X / s‖.
-            largest = _real(X).abs().max()
+            largest = real_view(X).abs().max()
             beta = self.norm(X / largest) * largest.to(torch.float64)
         limits = torch.finfo(self.dtype)
         if bool(beta > 0) and not 1 / limits.max <= float(beta) <= 1 / limits.tiny:
             # 1/β would overflow or underflow the working dtype (a B of subnormal or huge
             # entries): X / max|X| first, then by β / max|X|, which lies in [1, √(nk)].
-            largest = _real(X).abs().max() if largest is None else largest
+            largest = real_view(X).abs().max() if largest is None else largest
             torch.div(X, largest, out=self.V[0]).div_((beta / largest.to(torch.float64)).to(self.dtype))
         else:
             inverse = torch.where(beta > 0, 1 / beta.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
@@ -115,7 +115,7 @@ class Arnoldi:
     def norm(self, X):
         """‖X‖_w (0-d float64) for X of shape (n, k)."""
         if self.weights is None:
-            return torch.linalg.vector_norm(_real(X)).to(torch.float64)
+            return torch.linalg.vector_norm(real_view(X)).to(torch.float64)
         return torch.linalg.vector_norm(column_norms(X) * self.root_weights)
 
     def _dual(self, w):

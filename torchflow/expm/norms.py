@@ -11,7 +11,7 @@ import math
 import torch
 
 
-def _real(X):
+def real_view(X):
     """The real view of X (its real and imaginary parts as a last axis of 2), or X if real."""
     return torch.view_as_real(X) if X.is_complex() else X
 

@@ -129,9 +129,6 @@ def expm_multiply_taylor(problem, tol, *, max_degree=MAX_DEGREE):
     result = problem.new_result()
     estimates = torch.zeros(len(problem.times), dtype=torch.float64)
     info = ExpmInfo("taylor", tol)
-    # The terms' norms are summed as they are (no rescaling pass, no host sync each) where
-    # B's own are in the float range: terms whose squares then underflow are negligible.
-    rescale = not in_float_range(problem.B)
     for sweep in problem.sweeps:
         X = problem.B
         reference = column_norms(X)
@@ -145,6 +142,10 @@ def expm_multiply_taylor(problem, tol, *, max_degree=MAX_DEGREE):
             h = sweep.sign * interval / substeps
             growth = torch.exp(h * shift)
             for _ in range(substeps):
+                # The terms' norms are summed as they are (no rescaling pass, no host sync
+                # each) where the substep's start X has its norms in the float range: terms
+                # whose squares then underflow are negligible beside it.
+                rescale = not in_float_range(X)
                 F = X
                 term = X
                 last = column_norms(term, rescale)
