@@ -285,18 +285,18 @@ def test_B_whose_squared_norms_leave_the_float_range(dtype, scale, method, optio
 
 @pytest.mark.parametrize("method", ["krylov", "taylor", "ode", "dense"])
 def test_flow_that_grows_past_the_range_of_its_squares(method):
-    # A = M + 340 I: X(t) = e^{340 t} exp(tM) B reaches 5e155, whose squares overflow float64,
+    # A = M + 450 I: X(t) = e^{450 t} exp(tM) B reaches 1e274 (squares overflow float64 past 1e154),
     # from a B of norm about 1: norms taken along the way must still rescale.
     rng = np.random.default_rng(3)
     M = rng.standard_normal((200, 200))
     M = (M + M.T) / np.sqrt(200) / 3
     B = rng.standard_normal((200, 2))
-    times = np.linspace(0, 1.05, 6)
+    times = np.linspace(0, 1.4, 6)
     exact = np.stack([scipy.linalg.expm(t * M) @ B for t in times])
-    A = torch.tensor(M + 340 * np.eye(200)).to_sparse_csr()
+    A = torch.tensor(M + 450 * np.eye(200)).to_sparse_csr()
     result = expm_multiply(A, torch.tensor(B), torch.tensor(times), method=method).numpy()
-    scaled = result / np.exp(340 * times)[:, None, None]
-    # "ode" meets tol per step (rtol = tol / 100), not over the sweep: 1.1e-8 here.
+    scaled = result / np.exp(450 * times)[:, None, None]
+    # "ode" meets tol per step (rtol = tol / 100), not over the sweep: 1.8e-8 here.
     tol = 1e-7 if method == "ode" else 1e-8
     assert np.abs(scaled - exact).max() <= SLACK * tol * np.abs(exact).max()
 
