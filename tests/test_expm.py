@@ -253,6 +253,7 @@ def test_krylov_columns_of_very_different_scales_each_meet_tol(orth):
 @pytest.mark.parametrize("dtype, scale", [
     (torch.float64, 1e-170), (torch.float64, 1e160), (torch.float64, 1e-310),
     (torch.float32, 1e-25), (torch.float32, 1e25), (torch.float32, 1e-40),
+    (torch.complex128, 1e-170), (torch.complex128, 1e-310), (torch.complex64, 1e-40),
 ])
 def test_B_whose_squared_norms_leave_the_float_range(dtype, scale, method, options):
     # ‖B‖² under- or overflows the dtype (torch's norms do not rescale), or B is subnormal
@@ -260,25 +261,32 @@ def test_B_whose_squared_norms_leave_the_float_range(dtype, scale, method, optio
     # scale × exp(tA)B of the unscaled B, not zeros, NaN or an early stop.
     A = _random(300, 17)
     A = (A + A.T) / np.sqrt(300)  # symmetric: the hermitian structure runs Lanczos
-    B = np.random.default_rng(5).standard_normal((300, 2)) * np.array([1.0, 1e-3])
+    rng = np.random.default_rng(5)
+    B = rng.standard_normal((300, 2)) * np.array([1.0, 1e-3])
+    if dtype.is_complex:
+        B = B + 1j * rng.standard_normal((300, 2)) * np.array([1.0, 1e-3])
     times = np.linspace(0, 2, 5)
     exact, maxima = _reference(A, B, times)
+    real = dtype.to_real()
     sparse = torch.tensor(A, dtype=dtype).to_sparse_csr()  # sparse: n = 300 takes Krylov, not the dense rule
-    arguments = (sparse, torch.tensor(B, dtype=dtype) * scale, torch.tensor(times, dtype=dtype))
-    subnormal = scale < torch.finfo(dtype).tiny
-    if method == "ode" and dtype == torch.float32 and subnormal:
-        # atol = rtol·max|B| underflows float32: torchdiffeq's step size collapses, and says so.
-        with pytest.raises(RuntimeError, match="torchdiffeq"):
-            expm_multiply(*arguments, method=method, **options)
-        return
+    # Scaled part by part: a complex product with a subnormal factor is not exact in torch.
+    scaled = torch.tensor(B.real, dtype=real) * scale
+    if dtype.is_complex:
+        scaled = torch.complex(scaled, torch.tensor(B.imag, dtype=real) * scale)
+    arguments = (sparse, scaled, torch.tensor(times, dtype=real))
     result, info = expm_multiply(*arguments, method=method, return_info=True, **options)
     if method == "krylov":
         assert info.recurrence == ("lanczos" if options["structure"] == "hermitian" else "arnoldi")
-    relative = np.linalg.norm(result.double().numpy() / scale - exact, axis=1) / maxima
-    tol = 1e-8 if dtype == torch.float64 else 1e-5
+    values = result.numpy()
+    # Unscaled part by part too (numpy's complex division by 1e-310 squares it to 0).
+    unscaled = values.real.astype(np.float64) / scale
+    if dtype.is_complex:
+        unscaled = unscaled + 1j * (values.imag.astype(np.float64) / scale)
+    relative = np.linalg.norm(unscaled - exact, axis=1) / maxima
+    tol = 1e-8 if real == torch.float64 else 1e-5
     # A subnormal column keeps only the digits above the smallest subnormal, in B as in
     # the result: 1e-3 × 1e-40 in float32 is 70 times 1.4e-45, two digits.
-    finfo = torch.finfo(dtype)
+    finfo = torch.finfo(real)
     resolution = finfo.tiny * finfo.eps / (scale * np.abs(B).max(axis=0))
     assert (relative <= SLACK * np.maximum(tol, 10 * resolution)).all()
 

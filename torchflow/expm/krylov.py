@@ -94,16 +94,23 @@ class Arnoldi:
         self.root_weights = None if weights is None else weights.sqrt()
         beta = self.norm(X)
         largest = None
+        # X / s for a real s, on the real view: torch's complex division by a subnormal
+        # (or huge) real number is NaN, as it squares the divisor.
+        def divided(s, out=None):
+            quotient = torch.div(real_view(X), s, out=None if out is None else real_view(out))
+            return out if out is not None else torch.view_as_complex(quotient) if X.is_complex() else quotient
+
         if not bool(torch.isfinite(beta) & (beta > 0)) and bool(X.ne(0).any()):
             # The squares under- or overflowed (torch's norms do not rescale): ‖X‖ = s‖X / s‖.
             largest = real_view(X).abs().max()
-            beta = self.norm(X / largest) * largest.to(torch.float64)
+            beta = self.norm(divided(largest)) * largest.to(torch.float64)
         limits = torch.finfo(self.dtype)
         if bool(beta > 0) and not 1 / limits.max <= float(beta) <= 1 / limits.tiny:
             # 1/β would overflow or underflow the working dtype (a B of subnormal or huge
             # entries): X / max|X| first, then by β / max|X|, which lies in [1, √(nk)].
             largest = real_view(X).abs().max() if largest is None else largest
-            torch.div(X, largest, out=self.V[0]).div_((beta / largest.to(torch.float64)).to(self.dtype))
+            divided(largest, out=self.V[0])
+            real_view(self.V[0]).div_((beta / largest.to(torch.float64)).to(largest.dtype))
         else:
             inverse = torch.where(beta > 0, 1 / beta.clamp_min(torch.finfo(torch.float64).tiny), 0.0)
             torch.mul(X, inverse.to(self.dtype), out=self.V[0])

@@ -1,5 +1,16 @@
 """Cross-check method: integrate dX/dt = A X with torchdiffeq's ``odeint``."""
+import math
+
+import torch
+
 from .info import ExpmInfo
+from .norms import real_view
+
+
+def _times_power_of_two(X, exponent):
+    """X·2^exponent, exact, in two factors (2^exponent alone may leave the float range)."""
+    half = exponent // 2
+    return X * 2.0**half * 2.0**(exponent - half)
 
 
 def expm_multiply_ode(problem, tol, *, ode_method="dopri5", rtol=None, atol=None, ode_options=None):
@@ -28,16 +39,27 @@ def expm_multiply_ode(problem, tol, *, ode_method="dopri5", rtol=None, atol=None
         ``matvecs`` counts right-hand-side evaluations; steps and the error estimate
         are not exposed by torchdiffeq and are None.
     """
-    import torch
     from torchdiffeq import odeint
 
     operator = problem.operator
     B = problem.B
+    # A B whose squares leave the float range (entries of 1e-170, 1e160 or subnormal in
+    # float64) is solved as B·2^e with max|B·2^e| near 1, and the samples scaled back: the
+    # flow is linear, powers of 2 are exact, and torchdiffeq's step-size control squares
+    # the state (its first step underflows to 0 for a subnormal B).
+    largest = float(real_view(B).abs().max()) if B.numel() else 0.0
+    limits = torch.finfo(B.dtype)
+    exponent = 0
+    if largest > 0 and not limits.tiny / limits.eps < largest * largest < limits.max * limits.eps:
+        exponent = -math.frexp(largest)[1]
+        B = _times_power_of_two(B, exponent)
+        largest = float(real_view(B).abs().max())
     if rtol is None:
         rtol = tol / 100
     if atol is None:
-        scale = float(B.abs().max()) if B.numel() else 0.0
-        atol = rtol * (scale if scale > 0 else 1.0)
+        atol = rtol * (largest if largest > 0 else 1.0)
+    elif exponent:
+        atol = math.ldexp(atol, exponent)  # the caller's atol, in the scaled units
     result = problem.new_result()
     for sweep in problem.sweeps:
         grid = torch.tensor([0.0] + [sweep.sign * x for x in sweep.times], dtype=B.dtype.to_real(), device=B.device)
@@ -52,6 +74,6 @@ def expm_multiply_ode(problem, tol, *, ode_method="dopri5", rtol=None, atol=None
                 "or its flow blows up for this dtype; use method='krylov', float64 or a looser tolerance"
             ) from None
         for index, value in zip(sweep.indices, trajectory[1:]):
-            result[index] = value
+            result[index] = _times_power_of_two(value, -exponent) if exponent else value
     info = ExpmInfo("ode", tol, matvecs=operator.matvecs, accepted_steps=None, rejected_steps=None)
     return result, info
