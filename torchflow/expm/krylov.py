@@ -190,6 +190,10 @@ class Arnoldi:
             columns.append(propagators[index] @ columns[-1])
         return torch.stack(columns)
 
+    def error_entry(self, sign, step):
+        """|[exp(sign·step·Ĥ) e_1]_{m+1}| (0-d): the entry the error estimate reads."""
+        return self.exponentials(sign, [step])[0, -1].abs()
+
     def hessenberg_norm(self):
         """‖H_m‖₁ (0-d), a lower estimate of ‖A‖₁ on the Krylov space."""
         return self.H[: self.size + 1, : self.size].abs().sum(0).max()
@@ -626,7 +630,7 @@ class _Stepper:
 
     def _local_error(self, sign, step, beta):
         """Estimated error (k,) of the current basis over a step of length ``step``."""
-        return beta * self.arnoldi.exponentials(sign, [step])[0, -1].abs() * self.spread
+        return beta * self.arnoldi.error_entry(sign, step) * self.spread
 
     @staticmethod
     def _excess(local_error, allowance):

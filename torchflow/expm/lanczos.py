@@ -170,20 +170,35 @@ class Lanczos(Arnoldi):
         return math.sqrt(float(torch.dot(flat, flat)))
 
     def _eigendecomposition(self):
-        """(λ, Q) of T_m, m = size, computed once per size.
+        """(λ, Q) of T_m as NumPy arrays, m = size, computed once per size.
 
         By LAPACK's tridiagonal solver (``scipy.linalg.eigh_tridiagonal``) on the host,
         where α and β already are: at m = 128 it takes 0.8 ms against 1.5 ms for
         ``torch.linalg.eigh`` of the dense T (which reduces T to tridiagonal form
-        again), with the same residual and orthogonality (~1e-15); Q and λ then go to the
-        blocks' device, a small copy.
+        again), with the same residual and orthogonality (~1e-15).
         """
         m = self.size
         if self._eigen is None or self._eigen[0] != m:
             lam, Q = scipy.linalg.eigh_tridiagonal(np.asarray(self.alphas), np.asarray(self.betas[: m - 1]))
-            device = self.V.device
-            self._eigen = (m, torch.from_numpy(lam).to(device), torch.from_numpy(Q).to(device))
+            self._eigen = (m, lam, Q)
         return self._eigen[1:]
+
+    def error_entry(self, sign, step):
+        """|[exp(sign·step·Ĥ) e_1]_{m+1}| (a float): the error estimate's one entry, on the host.
+
+        |c β_m Σ_j Q_{mj} Q_{1j} s φ(s c λ_j)| from λ and the first and last rows of Q, in
+        NumPy where the eigendecomposition already is: a convergence check costs the
+        eigendecomposition and a few vector operations, and moves nothing to the blocks'
+        device (the Schrödinger example's 41 checks: 31 against 35–48 ms a call through the
+        coefficients' torch path, one thread).
+        """
+        m = self.size
+        lam, Q = self._eigendecomposition()
+        z = (sign * step * self.factor) * lam
+        nonzero = z != 0
+        phi = np.ones_like(z)
+        phi[nonzero] = np.expm1(z[nonzero]) / z[nonzero]
+        return abs(step * self.betas[m - 1] * np.dot(phi, Q[m - 1] * Q[0]))
 
     def exponentials(self, sign, steps):
         """exp(sign·s·Ĥ)[:, 0] for every s in ``steps``: (len(steps), size + 1), as :meth:`Arnoldi.exponentials`.
@@ -192,7 +207,8 @@ class Lanczos(Arnoldi):
         last entry c β_m Σ_j Q_{mj} Q_{1j} s φ(s c λ_j) (module docstring).
         """
         m = self.size
-        lam, Q = self._eigendecomposition()
+        device = self.V.device
+        lam, Q = (torch.from_numpy(array).to(device) for array in self._eigendecomposition())
         dtype = self._hessenberg.dtype
         s = torch.tensor(steps, dtype=torch.float64, device=lam.device)[:, None]
         z = (sign * s * lam).to(dtype) * self.factor  # (q, m): s c λ_j
