@@ -197,8 +197,10 @@ class Lanczos(Arnoldi):
         z = (sign * step * self.factor) * lam
         nonzero = z != 0
         phi = np.ones_like(z)
-        phi[nonzero] = np.expm1(z[nonzero]) / z[nonzero]
-        return abs(step * self.betas[m - 1] * np.dot(phi, Q[m - 1] * Q[0]))
+        # An entry that overflows is inf, as in torch, which the stepper reads as "too long a step".
+        with np.errstate(over="ignore", invalid="ignore"):
+            phi[nonzero] = np.expm1(z[nonzero]) / z[nonzero]
+            return abs(step * self.betas[m - 1] * np.dot(phi, Q[m - 1] * Q[0]))
 
     def exponentials(self, sign, steps):
         """exp(sign·s·Ĥ)[:, 0] for every s in ``steps``: (len(steps), size + 1), as :meth:`Arnoldi.exponentials`.
