@@ -11,7 +11,7 @@ real or complex (float32/64, complex64/128), B dense or torch sparse (made dense
 * ``"krylov"`` (default): adaptive Arnoldi steps with dense output (:mod:`.krylov`);
 * ``"taylor"``: truncated Taylor series after Al-Mohy & Higham (:mod:`.taylor`);
 * ``"ode"``: torchdiffeq ``odeint`` on dX/dt = A X, the independent cross-check (:mod:`.ode`);
-* ``"dense"``: ``torch.linalg.matrix_exp``, small n only (:mod:`.dense`).
+* ``"dense"``: dense matrix exponentials (:mod:`.matrix_exponential`), small n only (:mod:`.dense`).
 
 Gradients reach A's values (CSR: on its pattern), a dense A, B and a tensor t through a
 ``torch.autograd.Function`` (:mod:`.function`) whose backward is an adjoint:

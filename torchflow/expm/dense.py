@@ -1,7 +1,8 @@
-"""Reference method: X(t_i) = torch.linalg.matrix_exp(t_i A) · B, for small n only."""
+"""Reference method: X(t_i) = exp(t_i A) · B by dense matrix exponentials (:mod:`.matrix_exponential`), small n only."""
 import torch
 
 from .info import ExpmInfo
+from .matrix_exponential import matrix_exp
 
 MAX_DENSE_SIZE = 5000
 # method="krylov" runs this method instead for a stored A up to this size, while
@@ -13,6 +14,8 @@ SMALL_WORK = 2e6
 # blocks) for at most STIFF_TIMES times (Krylov's dense output serves many times at once).
 STIFF_SIZE = 1024
 STIFF_TIMES = 4
+# Entries of the n × n exponentials formed at once (a batch of times).
+BATCH_ENTRIES = 2**20
 
 
 def preferred(problem, tol):
@@ -40,7 +43,7 @@ def preferred(problem, tol):
     return None
 
 def expm_multiply_dense(problem, tol, *, max_size=MAX_DENSE_SIZE):
-    """exp(t_i A) B with one dense n × n matrix exponential per time.
+    """exp(t_i A) B with one dense n × n matrix exponential per time (batches of times at once).
 
     Parameters
     ----------
@@ -64,9 +67,13 @@ def expm_multiply_dense(problem, tol, *, max_size=MAX_DENSE_SIZE):
         )
     result = problem.new_result()
     matrix = operator.to_dense()
+    batch = max(1, BATCH_ENTRIES // max(1, operator.n) ** 2)
     for sweep in problem.sweeps:
-        for time, index in zip(sweep.times, sweep.indices):
-            result[index] = torch.linalg.matrix_exp((sweep.sign * time) * matrix) @ problem.B
+        for first in range(0, len(sweep.times), batch):
+            times = sweep.times[first:first + batch]
+            scales = torch.tensor(times, dtype=torch.float64, device=matrix.device).to(matrix.dtype) * sweep.sign
+            values = matrix_exp(scales[:, None, None] * matrix) @ problem.B
+            result[sweep.indices[first:first + batch]] = values.to(result.dtype)
     norm = float(matrix.abs().sum(0).max()) if operator.n else 0.0
     eps = torch.finfo(problem.dtype).eps
     estimates = torch.tensor([eps * max(1.0, abs(t) * norm) for t in problem.times], dtype=torch.float64)

@@ -20,6 +20,7 @@ import torch
 
 from . import workspace
 from .info import ExpmInfo
+from .matrix_exponential import matrix_exp
 from .memory import basis_size
 from .norms import column_norms, real_view
 
@@ -181,7 +182,7 @@ class Arnoldi:
         increments = [b - a for a, b in zip([0.0] + list(steps[:-1]), steps)]
         distinct = sorted(set(increments))
         scales = torch.tensor(distinct, dtype=torch.float64, device=self.H.device) * sign
-        propagators = torch.linalg.matrix_exp(scales[:, None, None] * augmented)
+        propagators = matrix_exp(scales[:, None, None] * augmented)
         if len(steps) == 1:
             return propagators[..., 0]
         which = [distinct.index(increment) for increment in increments]

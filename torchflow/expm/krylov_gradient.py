@@ -12,6 +12,7 @@ GEMM per λ basis and one sampled product per forward step.
 import torch
 
 from . import workspace
+from .matrix_exponential import matrix_exp
 
 # Basis blocks per sampled product when a forward step's ∂A is formed.
 FLUSH_BLOCKS = 24
@@ -41,13 +42,13 @@ class KrylovIntegral:
         for number, a, b in self.trajectory.pieces(sign, low, high):
             forward = self.trajectory.steps[sign][number]
             c = forward.coefficients(sign, a - forward.start)
-            d = torch.linalg.matrix_exp(sign * (anchor - b - start) * H)[:, 0] * beta
+            d = matrix_exp(sign * (anchor - b - start) * H)[:, 0] * beta
             size, lam_size = len(c), len(d)
             block = c.new_zeros((lam_size + size, lam_size + size))
             block[:lam_size, :lam_size] = sign * H
             block[:lam_size, lam_size:] = torch.outer(d, c.conj())
             block[lam_size:, lam_size:] = sign * forward.H.mH
-            integral = torch.linalg.matrix_exp((b - a) * block)[:lam_size, lam_size:]
+            integral = matrix_exp((b - a) * block)[:lam_size, lam_size:]
             if number not in self.accumulated:
                 self.accumulated[number] = StepAccumulator(W, size)
             self.accumulated[number].add(W, integral, self.drop)

@@ -10,6 +10,7 @@ from typing import Optional
 import torch
 
 from . import workspace
+from .matrix_exponential import matrix_exp
 
 
 @dataclass
@@ -27,7 +28,7 @@ class Step:
 
     def coefficients(self, sign, offset):
         """β exp(sign·offset·H) e_1 (size,) float64: X(start + offset) = Σ_i c_i V_i."""
-        return torch.linalg.matrix_exp(sign * offset * self.H)[:, 0] * self.beta
+        return matrix_exp(sign * offset * self.H)[:, 0] * self.beta
 
 
 class Trajectory:

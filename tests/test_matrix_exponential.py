@@ -1,0 +1,114 @@
+"""torchflow.expm.matrix_exponential.matrix_exp against scipy.linalg.expm and exact exponentials."""
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+from torchflow.expm.matrix_exponential import _THETAS, matrix_exp
+
+DTYPES = [torch.float64, torch.float32, torch.complex128, torch.complex64]
+
+
+def _random(n, norm, dtype, seed):
+    rng = np.random.default_rng(seed)
+    M = rng.standard_normal((n, n))
+    if dtype.is_complex:
+        M = M + 1j * rng.standard_normal((n, n))
+    return M * (norm / np.abs(M).sum(0).max())
+
+
+def _eps(dtype):
+    return torch.finfo(dtype).eps
+
+
+def _norms(dtype):
+    """1-norms inside each degree's interval (just below its θ) and beyond θ_18 (squarings)."""
+    thetas = _THETAS[torch.float32 if _eps(dtype) > 1e-10 else torch.float64]
+    return [0.9 * theta for theta in thetas] + [0.5 * thetas[0], 7.0, 60.0]
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("n", [2, 6, 31])
+def test_every_degree_agrees_with_scipy(dtype, n):
+    for index, norm in enumerate(_norms(dtype)):
+        M = _random(n, norm, dtype, seed=index)
+        exact = scipy.linalg.expm(M)
+        A = torch.from_numpy(M).to(dtype)
+        result = matrix_exp(A)
+        assert result.dtype == dtype and result.shape == (n, n)
+        error = np.abs(result.numpy().astype(exact.dtype) - exact).max() / np.abs(exact).max()
+        # The input itself is rounded to the dtype: ε·‖A‖ of condition on top of the method's ε.
+        assert error <= 40 * _eps(dtype) * max(1.0, norm), f"‖A‖₁ = {norm:g}: error {error:.2e}"
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+def test_rotation_generator_gives_cosine_and_sine(dtype):
+    for angle in (1e-9, 0.3, 2.0, 40.0):
+        A = torch.tensor([[0.0, -angle], [angle, 0.0]], dtype=dtype)
+        exact = torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]], dtype=torch.float64)
+        error = float((matrix_exp(A).to(torch.complex128) - exact).abs().max())
+        assert error <= 20 * _eps(dtype) * max(1.0, angle)
+
+
+def test_nilpotent_matrix_gives_its_finite_series():
+    N = torch.diag(torch.tensor([3.0, -2.0, 5.0], dtype=torch.float64), 1)  # N⁴ = 0
+    exact = torch.eye(4, dtype=torch.float64) + N + N @ N / 2 + N @ N @ N / 6
+    torch.testing.assert_close(matrix_exp(N), exact, rtol=1e-15, atol=1e-14)
+
+
+def test_diagonal_matrix_gives_the_exponentials_of_its_entries():
+    d = torch.tensor([-30.0, -1.0, 0.0, 1e-3, 2.5, 12.0], dtype=torch.float64)
+    torch.testing.assert_close(matrix_exp(torch.diag(d)), torch.diag(d.exp()), rtol=1e-14, atol=0.0)
+
+
+def test_a_batch_of_mixed_norms_is_each_matrix_on_its_own():
+    scales = [0.0, 1e-6, 0.03, 0.25, 1.0, 9.0, 300.0]
+    A = torch.stack([torch.from_numpy(_random(5, s, torch.float64, seed=i)) for i, s in enumerate(scales)])
+    batch = matrix_exp(A.view(7, 1, 5, 5))
+    assert batch.shape == (7, 1, 5, 5)
+    for i in range(len(scales)):
+        assert torch.equal(batch[i, 0], matrix_exp(A[i]))
+        exact = scipy.linalg.expm(A[i].numpy())
+        assert np.abs(batch[i, 0].numpy() - exact).max() <= 1e-13 * max(1.0, scales[i]) * np.abs(exact).max()
+
+
+def test_inverse_is_the_exponential_of_the_negated_matrix():
+    A = torch.from_numpy(_random(20, 15.0, torch.complex128, seed=3))
+    product = matrix_exp(A) @ matrix_exp(-A)
+    torch.testing.assert_close(product, torch.eye(20, dtype=torch.complex128), rtol=0, atol=1e-10)
+
+
+def test_small_and_degenerate_shapes():
+    assert matrix_exp(torch.zeros(0, 0)).shape == (0, 0)
+    assert matrix_exp(torch.zeros(3, 0, 0)).shape == (3, 0, 0)
+    torch.testing.assert_close(matrix_exp(torch.tensor([[2.0]], dtype=torch.float64)), torch.tensor([[math.e**2]], dtype=torch.float64))
+    torch.testing.assert_close(matrix_exp(torch.zeros(4, 4, dtype=torch.float64)), torch.eye(4, dtype=torch.float64))
+
+
+def test_non_finite_matrix_gives_nan_and_others_in_its_batch_are_kept():
+    A = torch.zeros(2, 3, 3, dtype=torch.float64)
+    A[0, 1, 2] = math.inf
+    result = matrix_exp(A)
+    assert torch.isnan(result[0]).all()
+    torch.testing.assert_close(result[1], torch.eye(3, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("shape", [(3,), (2, 3), (4, 2, 3)])
+def test_non_square_input_is_refused(shape):
+    with pytest.raises(ValueError, match="square"):
+        matrix_exp(torch.zeros(shape))
+
+
+@pytest.mark.parametrize("norm", [1e-3, 0.02, 0.045])
+def test_dense_expm_multiply_is_exact_where_degree_8_serves(norm):
+    # ‖tA‖₁ in (θ_4, θ_8] = (3.4e-4, 0.05]: torch 2.13's matrix_exp errs by up to ~1e4 ε here.
+    from torchflow import expm_multiply
+
+    M = _random(12, norm, torch.float64, seed=7)
+    B = np.random.default_rng(8).standard_normal((12, 2))
+    exact = scipy.linalg.expm(M) @ B
+    result, info = expm_multiply(torch.from_numpy(M), torch.from_numpy(B), 1.0, method="dense", return_info=True)
+    error = np.abs(result.numpy() - exact).max() / np.abs(exact).max()
+    assert error <= 20 * _eps(torch.float64), f"error {error:.2e}, estimate {info.error_estimate:.1e}"
