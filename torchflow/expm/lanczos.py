@@ -43,7 +43,6 @@ pass as α_j would save two passes, but it amplifies the normalisation error by 
 import math
 
 import numpy as np
-import scipy.linalg
 import torch
 
 from .krylov import Arnoldi, dots
@@ -172,15 +171,22 @@ class Lanczos(Arnoldi):
     def _eigendecomposition(self):
         """(λ, Q) of T_m as NumPy arrays, m = size, computed once per size.
 
-        By LAPACK's tridiagonal solver (``scipy.linalg.eigh_tridiagonal``) on the host,
-        where α and β already are: at m = 128 it takes 0.8 ms against 1.5 ms for
-        ``torch.linalg.eigh`` of the dense T (which reduces T to tridiagonal form
-        again), with the same residual and orthogonality (~1e-15).
+        On the host, where α and β are, by ``torch.linalg.eigh`` of the dense T (torch's
+        LAPACK): 1.5 ms at m = 128 on the Schrödinger example's T, residual and
+        orthogonality ~1e-15. Not scipy's ``eigh_tridiagonal``: its default (LAPACK's
+        divide-and-conquer ``stevd``, 1.2 ms) calls a threaded GEMM of numpy's OpenBLAS,
+        whose idle workers then spin for a while and take a core from torch's threads
+        (with two torch threads on two cores: 0.41 against 0.39 s a call, medians of 10,
+        in-process alternation), and its ``stemr`` (MRRR, 1.0 ms) leaves Q orthogonal to
+        only 1e-13 on that T, whose Ritz values cluster.
         """
         m = self.size
         if self._eigen is None or self._eigen[0] != m:
-            lam, Q = scipy.linalg.eigh_tridiagonal(np.asarray(self.alphas), np.asarray(self.betas[: m - 1]))
-            self._eigen = (m, lam, Q)
+            alphas = torch.tensor(self.alphas, dtype=torch.float64)
+            betas = torch.tensor(self.betas[: m - 1], dtype=torch.float64)
+            T = torch.diag(alphas) + torch.diag(betas, 1) + torch.diag(betas, -1)
+            lam, Q = torch.linalg.eigh(T)
+            self._eigen = (m, lam.numpy(), Q.numpy())
         return self._eigen[1:]
 
     def error_entry(self, sign, step):
