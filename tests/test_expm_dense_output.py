@@ -1,8 +1,8 @@
-"""Krylov steps with many output times: chained dense output, the split of offsets into runs, checks and step search.
+"""Krylov steps with many output times: chained dense output, the basis segments of the outputs, checks and step search.
 
 References: exp(−itH) from the eigendecomposition of a real symmetric H, ``torch.linalg.matrix_exp``
-of the whole (n × n) matrix at every time (the non-normal case), and, for the split of
-output offsets, an enumeration of every split.
+of the whole (n × n) matrix at every time (the non-normal case), and, for the split of the
+outputs into basis segments, an enumeration of every split.
 """
 import itertools
 
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from torchflow.expm import expm_multiply
-from torchflow.expm.krylov import _PACKING, _chunks
+from torchflow.expm.krylov import _segments
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -80,23 +80,68 @@ def test_real_nonnormal_many_frames_in_one_step():
     assert float((X - reference).abs().max() / reference.abs().max()) <= 1e-11
 
 
-def _cost(lengths, split):
-    return sum(max(lengths[a:b]) * (b - a + _PACKING) for a, b in split)
+def _cost(bounds, segments, segment_cost):
+    return sum((len(bounds) - first) * (upper - lower + segment_cost) for first, lower, upper in segments)
 
 
-def _every_split(q):
-    for cuts in itertools.product([False, True], repeat=q - 1):
-        bounds = [0] + [i + 1 for i, cut in enumerate(cuts) if cut] + [q]
-        yield list(zip(bounds, bounds[1:]))
+def _every_segmentation(bounds):
+    """Every split of the outputs into runs (c_j ≥ 1 cuts anywhere), as (c_j, U_{j−1}, U_j)."""
+    q = len(bounds)
+    for chosen in itertools.product([False, True], repeat=q - 1):
+        cuts = [0] + [i + 1 for i, cut in enumerate(chosen) if cut]
+        uppers = [bounds[c - 1] for c in cuts[1:]] + [bounds[-1]]
+        yield list(zip(cuts, [0] + uppers[:-1], uppers))
 
 
 @pytest.mark.parametrize(
-    "lengths",
-    [[1], [3, 3, 3], [1, 2, 40, 41, 41], [1, 1, 1, 1, 1, 1, 60, 60], [5, 50, 5, 50, 5, 50, 5],
-     [1, 2, 3, 5, 8, 13, 21, 34, 55, 89, 120, 128]],
+    "bounds",
+    [[1], [3, 3, 3], [1, 2, 40, 41, 41], [1, 1, 1, 1, 1, 1, 60, 60], [5, 50, 50, 50, 50, 50, 50],
+     [1, 2, 3, 5, 8, 13, 21, 34, 55, 89, 120, 128], [7, 9, 11, 13, 14, 16, 17, 19, 21, 22, 24, 25, 27, 28]],
 )
-def test_chunks_is_the_cheapest_split(lengths):
-    split = _chunks(lengths)
-    assert split[0][0] == 0 and split[-1][1] == len(lengths)
-    assert all(a < b and b == c for (a, b), (c, _) in zip(split, split[1:] + [(split[-1][1], None)]))
-    assert _cost(lengths, split) == min(_cost(lengths, candidate) for candidate in _every_split(len(lengths)))
+@pytest.mark.parametrize("segment_cost", [0, 4])
+def test_segments_are_the_cheapest_split(bounds, segment_cost):
+    segments = _segments(bounds, segment_cost)
+    # A cover: the first run starts at output 0 with block 0, each run starts where the last ended.
+    assert segments[0][:2] == (0, 0) and segments[-1][2] == bounds[-1]
+    assert all(a[0] < b[0] and a[2] == b[1] for a, b in zip(segments, segments[1:]))
+    # Every output gets at least the blocks it needs: all segments starting at or before it.
+    for i, needed in enumerate(bounds):
+        assert max(upper for first, _, upper in segments if first <= i) >= needed
+    best = min(_cost(bounds, candidate, segment_cost) for candidate in _every_segmentation(bounds))
+    assert _cost(bounds, segments, segment_cost) == best
+    if segment_cost == 0:
+        # Free segments: no output combines a block it does not need.
+        assert len(segments) == len(set(bounds))
+
+
+@pytest.mark.parametrize("case", ["real", "complex", "float32 samples", "both sweeps"])
+def test_outputs_combined_in_column_tiles_match_the_reference(case, monkeypatch):
+    # A budget of 4 kB makes every step's outputs too large for it: column tiles of
+    # 1024 entries (2 per block here) with merged segments, the path of |V| ≥ 10⁵ meshes.
+    from torchflow.expm import krylov
+
+    generator = torch.Generator().manual_seed(5)
+    times = torch.linspace(-1.0, 1.5, 11, dtype=torch.float64) if case == "both sweeps" else torch.linspace(0, 1.5, 13, dtype=torch.float64)
+    if case == "complex":
+        H = _hamiltonian(700, 2, 10.0)
+        A, B = (-1j * H).to(torch.complex128).to_sparse_csr(), torch.cat([_packet(700), _packet(700).flip(0)], 1)
+        reference = _unitary_reference(H, B, times)
+    else:
+        n = 400
+        dense = 3.0 * torch.diag(torch.ones(n - 1, dtype=torch.float64), 1) - torch.diag(torch.ones(n - 1, dtype=torch.float64), -1)
+        dense = dense + torch.diag(torch.rand(n, generator=generator, dtype=torch.float64)) - 2 * torch.eye(n, dtype=torch.float64)
+        A, B = dense.to_sparse_csr(), torch.randn(n, 3, generator=generator, dtype=torch.float64)
+        reference = _reference(dense, B, times)
+    kwargs = dict(tol=1e-11, m_max=40)
+    untiled = expm_multiply(A, B, times, **kwargs)
+    monkeypatch.setattr(krylov, "_SEGMENTED_BYTES", 4096)
+    if case == "float32 samples":
+        tiled = torch.empty(untiled.shape, dtype=torch.float32)
+        expm_multiply(A, B, times, out=tiled, **kwargs)
+        torch.testing.assert_close(tiled, untiled.float(), rtol=2**-23, atol=1e-30)
+        return
+    tiled = expm_multiply(A, B, times, **kwargs)
+    scale = reference.abs().max()
+    assert float((tiled - reference).abs().max() / scale) <= 1e-10
+    # The tiles and merged segments change which blocks reach early outputs, not the value.
+    assert float((tiled - untiled).abs().max() / scale) <= 1e-11

@@ -14,6 +14,7 @@ incomplete (a short recurrence) or full (CGS2), ``orth="auto"`` choosing; the ba
 lives in the pooled buffer of :mod:`.workspace`. Design notes: docs/EXPM.md.
 """
 import functools
+import itertools
 import math
 
 import torch
@@ -35,14 +36,11 @@ _FAR_BELOW = 0.1
 _RETRY_TARGET = 0.5
 # Error / allowance below which the basis is checked after every block (see _Stepper._step).
 _CLOSE = 1e3
-# Output times combined per basis product (see _chunks): the cost of packing the basis
-# blocks for one product, in offsets (one thread, |V| = 163842, k = 3, 44 blocks: a
-# product for 4 offsets takes 140 ms, for 30 offsets 274 ms), and the most per product.
-_PACKING = 20
-_LONGEST_RUN = 256
-# Outputs of a step (bytes) up to which they are combined by basis segments instead (see
-# _Stepper._combine_by_segments): a few times the L2 cache and within a shared L3.
+# Outputs of a step combined by basis segments (see _Stepper._combine_by_segments): the
+# outputs and basis rows of a column tile fit in this many bytes, a few times the L2 cache
+# and within a shared L3; a segment's pass over its outputs costs about this many blocks.
 _SEGMENTED_BYTES = 16 * 2**20
+_SEGMENT_COST = 2
 # Complex Gram–Schmidt with at most this many basis blocks: a dot product per block.
 _FEW_DOTS = 4
 _EPS64 = torch.finfo(torch.float64).eps
@@ -226,29 +224,38 @@ def dots(basis, w):
     return torch.mv(basis, w.conj().resolve_conj()).conj()
 
 
-def _chunks(lengths):
-    """Split offsets 0 … q−1 into runs [(start, stop)] that share one product with the basis.
+def _segments(bounds, segment_cost):
+    """Split outputs 0 … q−1 with nondecreasing block counts ``bounds`` into runs sharing basis segments.
 
-    A run of r offsets whose longest needs s blocks costs about s·(r + _PACKING): the
-    BLAS product packs the s basis blocks once per run, which costs as much as combining
-    ``_PACKING`` more offsets. The split minimises that sum (a shortest path over the
-    offsets, runs of at most ``_LONGEST_RUN``); early offsets, which need few blocks,
-    get runs of their own only where that pays.
+    Returns [(c_j, U_{j−1}, U_j)]: segment j adds blocks [U_{j−1}, U_j) to outputs c_j … q−1
+    (c_0 = 0, U_{−1} = 0, U_j = bounds[c_{j+1} − 1], the last U = bounds[-1]). Its cost is
+    (q − c_j)·(U_j − U_{j−1} + ``segment_cost``): the products' work plus a pass over the
+    outputs. The split minimises the sum (a shortest path over the outputs where the count
+    grows); with ``segment_cost`` 0 every growth starts a segment.
     """
-    q = len(lengths)
-    best, cut = [0.0] + [math.inf] * q, [0] * (q + 1)
-    for stop in range(1, q + 1):
-        size = 0
-        for start in range(stop - 1, max(0, stop - _LONGEST_RUN) - 1, -1):
-            size = max(size, lengths[start])
-            cost = best[start] + size * (stop - start + _PACKING)
-            if cost < best[stop]:
-                best[stop], cut[stop] = cost, start
-    runs, stop = [], q
-    while stop > 0:
-        runs.append((cut[stop], stop))
-        stop = cut[stop]
-    return runs[::-1]
+    q = len(bounds)
+    starts = [0] + [i for i in range(1, q) if bounds[i] > bounds[i - 1]]
+    if segment_cost == 0:
+        cuts = starts
+    else:
+        # best[b]: cheapest cover of the outputs before starts[b] (b = len(starts): all).
+        ends = starts[1:] + [q]
+        best, previous = [0.0] + [math.inf] * len(starts), [0] * (len(starts) + 1)
+        for b in range(1, len(starts) + 1):
+            upper = bounds[ends[b - 1] - 1]
+            for a in range(b):
+                lower = bounds[starts[a] - 1] if starts[a] else 0
+                cost = best[a] + (q - starts[a]) * (upper - lower + segment_cost)
+                if cost < best[b]:
+                    best[b], previous[b] = cost, a
+        cuts, b = [], len(starts)
+        while b > 0:
+            b = previous[b]
+            cuts.append(starts[b])
+        cuts.reverse()
+    uppers = [bounds[c - 1] for c in cuts[1:]] + [bounds[-1]]
+    lowers = [0] + uppers[:-1]
+    return list(zip(cuts, lowers, uppers))
 
 
 def hessenberg_dtype(dtype):
@@ -457,14 +464,12 @@ class _Stepper:
     def _combine(self, coefficients, reference, result, outputs):
         """Write β Σ_i y_i V_i of the output offsets into ``result[outputs]``.
 
-        Returns the value at the last offset (the step's end, (n, k)) and the error (k,)
-        of truncating y. Truncation: early offsets need few basis blocks (y_i(s) decays
-        like (s‖A‖)^i / i!), so coefficients below 1e-2·tol·‖X‖_ref (the smallest column
-        in weighted units) are dropped from the tail, and each chunk of offsets (see
-        :func:`_chunks`) uses only the leading blocks it needs, or, for the outputs of
-        a step that fit in ``_SEGMENTED_BYTES``, each output its own leading blocks
-        (:meth:`_combine_by_segments`); the dropped mass bounds the truncation error. A
-        step end that is no output is its own product.
+        Returns the value at the last offset (the step's end, (n, k), in the working dtype)
+        and the error (k,) of truncating y. Truncation: early offsets need few basis blocks
+        (y_i(s) decays like (s‖A‖)^i / i!), so coefficients below 1e-2·tol·‖X‖_ref (the
+        smallest column in weighted units) are dropped from the tail, and each output
+        combines only the leading blocks it needs (:meth:`_combine_by_segments`); the
+        dropped mass bounds the truncation error.
         """
         q, m = coefficients.shape
         live = self.spread > 0
@@ -473,77 +478,80 @@ class _Stepper:
         positions = torch.arange(1, m + 1, device=coefficients.device)
         lengths = (significant * positions).max(1).values.clamp_min(1).tolist()
         kept = torch.zeros((q, m), dtype=torch.bool, device=coefficients.device)
-        values = None
         count = len(outputs)
-        block_bytes = self.arnoldi.V[0].numel() * self.arnoldi.V.element_size()
-        segmented = count > 1 and count * block_bytes <= _SEGMENTED_BYTES
-        if segmented:
+        if count:
             end = None if q == count else (coefficients[-1], lengths[-1])
-            values = self._combine_by_segments(coefficients[:count], lengths[:count], result, outputs, kept, end)
-        for start, stop in () if segmented else _chunks(lengths[:count]):
-            size = max(lengths[start:stop])
-            kept[start:stop, :size] = True
-            written = outputs[start:stop]
-            block = coefficients[start:stop, :size]
-            if written == list(range(written[0], written[0] + len(written))) and result.dtype == self.arnoldi.dtype:
-                # Consecutive outputs: the product lands in the result directly.
-                values = self.arnoldi.combine(block, out=result[written[0]:written[-1] + 1])
-            else:
-                values = self.arnoldi.combine(block)
-                result[written] = values.to(result.dtype)
-        if q > len(outputs) and not segmented:
+            value = self._combine_by_segments(coefficients[:count], lengths[:count], result, outputs, kept, end)
+        else:
             kept[-1, : lengths[-1]] = True
-            values = self.arnoldi.combine(coefficients[-1:, : lengths[-1]])
+            value = self.arnoldi.combine(coefficients[-1:, : lengths[-1]])[0]
         dropped = torch.where(kept, 0.0, coefficients.abs()).sum(1).max() * self.spread
-        return values[-1], dropped
+        return value, dropped
 
     def _combine_by_segments(self, coefficients, lengths, result, outputs, kept, end=None):
-        """The outputs of a step by basis segments, into ``result[outputs]``; returns them (working dtype).
+        """The outputs of a step by basis segments, into ``result[outputs]``; returns the step's end (n, k).
 
-        Output i needs the blocks below L_i (made nondecreasing); the segment of blocks
-        [L_{i−1}, L_i) is added to outputs i, i+1, … by one product, so every block is
-        read once and output i combines only its L_i blocks (against max L for all of
-        them in one product); the outputs are read again per segment, which is cheap
-        while they fit in the cache (``_SEGMENTED_BYTES``). On the Schrödinger example
-        (15 outputs of blocks up to 128, n = 65536 complex) 33 ms against 77 ms.
+        Output i needs the blocks below L_i (made nondecreasing). The outputs are split by
+        :func:`_segments` into runs i ≥ c_j that share the blocks [U_{j−1}, U_j): one product
+        adds that segment to all of them, so every block is read once per column tile and
+        output i combines about its L_i blocks (against max L for all in one product:
+        the Schrödinger example's 15 outputs of up to 128 blocks, n = 65536 complex, 33
+        against 77 ms; D_v at |V| = 163842, 29 outputs of up to 44 blocks, 47–62 against
+        71 ms a call with two threads, 65–74 against 124 with one). Where the outputs fit in ``_SEGMENTED_BYTES`` every length is its own
+        segment and the outputs stay in the cache between them; larger ones are combined
+        in column tiles whose outputs and basis rows fit in that budget, with few
+        segments (each costs a pass over its outputs' tile, ``_SEGMENT_COST`` blocks).
+        Outputs that are not consecutive rows of ``result``, or of a narrower dtype (float32
+        samples of a float64 solve, rounded once), go through a tile-sized buffer.
 
-        ``end`` = (coefficients (m,), length): a step end that is no output, combined
-        segment by segment too while each segment is in the cache (a separate product
-        would read the whole basis from memory again: 12 ms of 128 blocks there); it
-        is then what is returned, (1, n, k).
+        ``end`` = (coefficients (m,), length): a step end that is no output, combined along
+        tile by tile while the basis rows are in the cache (a product of its own would read
+        the whole basis from memory again: 12 ms of 128 blocks on the Schrödinger example).
+        The step's end is returned in the working dtype: that output's value, or ``end``'s.
         """
         count, m = coefficients.shape
-        n, k = self.arnoldi.V.shape[1:]
-        direct = result.dtype == self.arnoldi.dtype and outputs == list(range(outputs[0], outputs[0] + count))
-        # Narrower samples (float32 out of a float64 solve) are rounded once, from the same sums.
-        values = result[outputs[0]:outputs[0] + count] if direct else torch.empty(
-            (count, n, k), dtype=self.arnoldi.dtype, device=result.device
-        )
-        out = values.view(count, n * k)
-        basis = self.arnoldi.V.view(-1, n * k)
-        block = coefficients.to(self.arnoldi.dtype)
-        final = None
+        V = self.arnoldi.V
+        n, k = V.shape[1:]
+        width = n * k
+        basis = V.view(-1, width)
+        block = coefficients.to(V.dtype)
+        bounds = list(itertools.accumulate(lengths, max))
+        element = V.element_size()
+        if count * width * element <= _SEGMENTED_BYTES:
+            tile, segment_cost = width, 0
+        else:
+            tile, segment_cost = max(1024, _SEGMENTED_BYTES // ((count + bounds[-1]) * element)), _SEGMENT_COST
+        segments = _segments(bounds, segment_cost)
+        for first, lower, upper in segments:
+            kept[first:count, lower:upper] = True
+        flat_result = result.view(result.shape[0], -1)
+        direct = result.dtype == V.dtype and outputs == list(range(outputs[0], outputs[0] + count))
+        if direct:
+            out = flat_result[outputs[0]:outputs[0] + count]
+        else:
+            buffer = torch.empty((count, min(tile, width)), dtype=V.dtype, device=V.device)
+            rows = torch.tensor(outputs, device=result.device)
+        # The step's end: the last output's row of ``out`` in place, else kept tile by tile.
+        last = out[-1] if direct and end is None else torch.empty(width, dtype=V.dtype, device=V.device)
         if end is not None:
-            end_coefficients, end_length = end[0].to(self.arnoldi.dtype), end[1]
+            end_coefficients, end_length = end[0].to(V.dtype), end[1]
             kept[-1, :end_length] = True
-            final = torch.zeros((1, n, k), dtype=self.arnoldi.dtype, device=result.device)
-        bound = 0
-        for i in range(count):
-            upper = max(bound, lengths[i])
-            kept[i:count, :upper] = True
-            if i == 0:
-                torch.mm(block[:, :upper], basis[:upper], out=out)
-            elif upper > bound:
-                out[i:].addmm_(block[i:, bound:upper], basis[bound:upper])
-            if final is not None and min(upper, end_length) > bound:
-                stop = min(upper, end_length)
-                final.view(n * k).addmv_(basis[bound:stop].T, end_coefficients[bound:stop])
-            bound = upper
-        if final is not None and end_length > bound:
-            final.view(n * k).addmv_(basis[bound:end_length].T, end_coefficients[bound:end_length])
-        if not direct:
-            result[outputs] = values.to(result.dtype)
-        return values if final is None else final
+        for start in range(0, width, tile):
+            stop = min(width, start + tile)
+            target = out[:, start:stop] if direct else buffer[:, : stop - start]
+            for number, (first, lower, upper) in enumerate(segments):
+                if number == 0:
+                    torch.mm(block[:, :upper], basis[:upper, start:stop], out=target)
+                else:
+                    target[first:].addmm_(block[first:, lower:upper], basis[lower:upper, start:stop])
+            if not direct:
+                flat_result[rows, start:stop] = target.to(result.dtype)
+            if end is None:
+                if not direct:
+                    last[start:stop] = target[-1]
+            else:
+                last[start:stop] = basis[:end_length, start:stop].T @ end_coefficients[:end_length]
+        return last.view(n, k)
 
     def _fall_back(self):
         self.window = None
