@@ -497,15 +497,16 @@ class _Stepper:
         output i combines about its L_i blocks (against max L for all in one product:
         the Schrödinger example's 15 outputs of up to 128 blocks, n = 65536 complex, 33
         against 77 ms; D_v at |V| = 163842, 29 outputs of up to 44 blocks, 47–62 against
-        71 ms a call with two threads, 65–74 against 124 with one). Where the outputs fit in ``_SEGMENTED_BYTES`` every length is its own
-        segment and the outputs stay in the cache between them; larger ones are combined
+        71 ms a call with two threads, 65–74 against 124 with one). Where the outputs fit
+        in ``_SEGMENTED_BYTES`` every length is its own segment and the outputs stay in the
+        cache between segments; larger ones are combined
         in column tiles whose outputs and basis rows fit in that budget, with few
         segments (each costs a pass over its outputs' tile, ``_SEGMENT_COST`` blocks).
         Outputs that are not consecutive rows of ``result``, or of a narrower dtype (float32
         samples of a float64 solve, rounded once), go through a tile-sized buffer.
 
         ``end`` = (coefficients (m,), length): a step end that is no output, combined along
-        tile by tile while the basis rows are in the cache (a product of its own would read
+        segment by segment while the basis rows are in the cache (a product of its own would read
         the whole basis from memory again: 12 ms of 128 blocks on the Schrödinger example).
         The step's end is returned in the working dtype: that output's value, or ``end``'s.
         """
@@ -536,6 +537,7 @@ class _Stepper:
         if end is not None:
             end_coefficients, end_length = end[0].to(V.dtype), end[1]
             kept[-1, :end_length] = True
+            last.zero_()
         for start in range(0, width, tile):
             stop = min(width, start + tile)
             target = out[:, start:stop] if direct else buffer[:, : stop - start]
@@ -544,13 +546,17 @@ class _Stepper:
                     torch.mm(block[:, :upper], basis[:upper, start:stop], out=target)
                 else:
                     target[first:].addmm_(block[first:, lower:upper], basis[lower:upper, start:stop])
+                if end is not None and min(upper, end_length) > lower:
+                    # The segment's basis rows, just read, are still in the cache.
+                    rows_used = slice(lower, min(upper, end_length))
+                    last[start:stop].addmv_(basis[rows_used, start:stop].T, end_coefficients[rows_used])
+            if end is not None and end_length > bounds[-1]:
+                rest = slice(bounds[-1], end_length)
+                last[start:stop].addmv_(basis[rest, start:stop].T, end_coefficients[rest])
             if not direct:
                 flat_result[rows, start:stop] = target.to(result.dtype)
-            if end is None:
-                if not direct:
+                if end is None:
                     last[start:stop] = target[-1]
-            else:
-                last[start:stop] = basis[:end_length, start:stop].T @ end_coefficients[:end_length]
         return last.view(n, k)
 
     def _fall_back(self):
