@@ -176,9 +176,9 @@ class Lanczos(Arnoldi):
         orthogonality ~1e-15. Not scipy's ``eigh_tridiagonal``: its default (LAPACK's
         divide-and-conquer ``stevd``, 1.2 ms) calls a threaded GEMM of numpy's OpenBLAS,
         whose idle workers then spin for a while and take a core from torch's threads
-        (with two torch threads on two cores: 0.41 against 0.39 s a call, medians of 10,
-        in-process alternation), and its ``stemr`` (MRRR, 1.0 ms) leaves Q orthogonal to
-        only 1e-13 on that T, whose Ritz values cluster.
+        (the Schrödinger example with two torch threads on two cores: 0.35–0.42 against
+        0.29–0.35 s a call, fresh processes alternating), and its ``stemr`` (MRRR, 1.0 ms)
+        leaves Q orthogonal to only 1e-13 on that T, whose Ritz values cluster.
         """
         m = self.size
         if self._eigen is None or self._eigen[0] != m:

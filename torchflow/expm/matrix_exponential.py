@@ -6,13 +6,15 @@ With s = max(0, ⌈log₂(‖A‖₁ / θ_18)⌉),
 
 T_d the Taylor polynomial of degree d ∈ {1, 2, 4, 8, 12, 18}, the lowest whose θ_d (the
 norm up to which its truncation error is below the unit roundoff) covers ‖A‖₁ (each matrix
-of a batch its own d and s), evaluated
-with 0, 1, 2, 3, 4 and 5 matrix products (Bader, Blanes & Casas 2019, "Computing the matrix
-exponential with an optimized Taylor polynomial approximation", Mathematics 7, 1174: the
-scheme and the θ_d of ``torch.linalg.matrix_exp``, whose own implementation does the same
-arithmetic). Here it costs those products and a dozen tensor operations: 100 × 100 with
-‖A‖₁ ≈ 10, 0.5 ms against 1.3 ms for ``torch.linalg.matrix_exp``; 7 × 7, 0.09 against
-0.7 ms (one thread; torch's spends most of its time on bookkeeping per degree).
+of a batch its own d and s), evaluated with 0, 1, 2, 3, 4 and 5 matrix products (Bader,
+Blanes & Casas 2019, "Computing the matrix exponential with an optimized Taylor polynomial
+approximation", Mathematics 7, 1174), the scheme and θ_d of ``torch.linalg.matrix_exp``.
+Two differences: the degree-8 coefficient x7 has x3² in its denominator, which makes T_8
+agree with the Taylor series through A⁸ (torch 2.13 has x3, which misses the coefficients
+of A⁵ … A⁸ by up to 8e-4 and errs by up to ~2·10⁴ ε in float64 at 1-norms in
+(3.4e-4, 0.05]), and less bookkeeping per call:
+one thread, 7 × 7 0.16 against 0.17–0.28 ms, 45 × 45 0.31 against 0.38 ms, 100 × 100
+(‖A‖₁ = 10) 0.90 against 1.20 ms.
 
 The small exponentials of the Krylov steps, their error checks and adjoints, and the dense
 method all go through :func:`matrix_exp`. It is not taped: callers run it on detached
@@ -39,8 +41,8 @@ _T8 = dict(
     x4=(-271 + 29 * _SQRT_177) / (315 * _X3),
     x5=(-11 + 11 * _SQRT_177) / (1260 * _X3),
     x6=(-99 + 11 * _SQRT_177) / (5040 * _X3),
-    # x3² here, as in the paper: with one x3 (torch 2.13's compute_T8) T_8 misses the Taylor
-    # coefficients of A⁵ … A⁸ by up to 8e-4, an error of 7000 ε at ‖A‖₁ = 0.05 in float64.
+    # x3², which matches the Taylor coefficients of A⁵ … A⁸; with one x3 (torch 2.13's
+    # compute_T8) they are off by up to 8e-4, an error of ~10⁴ ε at ‖A‖₁ = 0.05 in float64.
     x7=(89 - _SQRT_177) / (5040 * _X3**2),
     y2=(857 - 58 * _SQRT_177) / 630,
 )
