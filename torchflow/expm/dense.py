@@ -1,8 +1,12 @@
-"""Reference method: X(t_i) = exp(t_i A) · B by dense matrix exponentials (:mod:`.matrix_exponential`), small n only."""
+"""Reference method: X(t_i) = exp(t_i A) · B by dense matrix exponentials (:mod:`.matrix_exponential`), small n only.
+
+The exponential's scaled polynomial is applied to B instead of squared where that is
+cheaper (:func:`~.matrix_exponential.matrix_exp_times`).
+"""
 import torch
 
 from .info import ExpmInfo
-from .matrix_exponential import matrix_exp
+from .matrix_exponential import matrix_exp_times
 
 MAX_DENSE_SIZE = 5000
 # method="krylov" runs this method instead for a stored A up to this size, while
@@ -33,7 +37,7 @@ def preferred(problem, tol):
     if operator.kind == "operator" or n > STIFF_SIZE or not problem.times:
         return None
     with torch.no_grad():
-        stiffness = max(map(abs, problem.times)) * float(operator.shifted_norm1(0.0))
+        stiffness = max(map(abs, problem.times)) * operator.norm1()
     if torch.finfo(problem.dtype).eps * max(1.0, stiffness) > tol / 10:
         return None
     if n <= SMALL_SIZE and len(problem.times) * n**3 <= SMALL_WORK:
@@ -72,9 +76,10 @@ def expm_multiply_dense(problem, tol, *, max_size=MAX_DENSE_SIZE):
         for first in range(0, len(sweep.times), batch):
             times = sweep.times[first:first + batch]
             scales = torch.tensor(times, dtype=torch.float64, device=matrix.device).to(matrix.dtype) * sweep.sign
-            values = matrix_exp(scales[:, None, None] * matrix) @ problem.B
+            values = matrix_exp_times(scales[:, None, None] * matrix, problem.B)
             result[sweep.indices[first:first + batch]] = values.to(result.dtype)
-    norm = float(matrix.abs().sum(0).max()) if operator.n else 0.0
+    # A matrix-free A has its norm from the matrix its products made.
+    norm = 0.0 if not operator.n else operator.norm1() if operator.kind != "operator" else float(matrix.abs().sum(0).max())
     eps = torch.finfo(problem.dtype).eps
     estimates = torch.tensor([eps * max(1.0, abs(t) * norm) for t in problem.times], dtype=torch.float64)
     info = ExpmInfo(

@@ -21,7 +21,7 @@ import torch
 
 from . import workspace
 from .info import ExpmInfo
-from .matrix_exponential import matrix_exp
+from .matrix_exponential import matrix_exp, matrix_exp_column
 from .memory import basis_size
 from .norms import column_norms, real_view
 
@@ -180,9 +180,9 @@ class Arnoldi:
         increments = [b - a for a, b in zip([0.0] + list(steps[:-1]), steps)]
         distinct = sorted(set(increments))
         scales = torch.tensor(distinct, dtype=torch.float64, device=self.H.device) * sign
-        propagators = matrix_exp(scales[:, None, None] * augmented)
         if len(steps) == 1:
-            return propagators[..., 0]
+            return matrix_exp_column(scales[:, None, None] * augmented)
+        propagators = matrix_exp(scales[:, None, None] * augmented)
         which = [distinct.index(increment) for increment in increments]
         columns = [propagators[which[0], :, 0]]
         for index in which[1:]:

@@ -12,7 +12,7 @@ GEMM per λ basis and one sampled product per forward step.
 import torch
 
 from . import workspace
-from .matrix_exponential import matrix_exp
+from .matrix_exponential import matrix_exp, matrix_exp_column
 
 # Basis blocks per sampled product when a forward step's ∂A is formed.
 FLUSH_BLOCKS = 24
@@ -42,7 +42,7 @@ class KrylovIntegral:
         for number, a, b in self.trajectory.pieces(sign, low, high):
             forward = self.trajectory.steps[sign][number]
             c = forward.coefficients(sign, a - forward.start)
-            d = matrix_exp(sign * (anchor - b - start) * H)[:, 0] * beta
+            d = matrix_exp_column(sign * (anchor - b - start) * H) * beta
             size, lam_size = len(c), len(d)
             block = c.new_zeros((lam_size + size, lam_size + size))
             block[:lam_size, :lam_size] = sign * H

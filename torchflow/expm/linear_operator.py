@@ -56,6 +56,7 @@ class Operator:
         self.operand_dtype = None
         self.promoted_values = None
         self._product_matrix = None
+        self._norm1 = None
 
     @property
     def product_matrix(self):
@@ -153,11 +154,17 @@ class Operator:
             return torch.where(rows == cols, values, torch.zeros_like(values)).sum()
         return None
 
+    def norm1(self):
+        """‖A‖₁ as a float, computed once (the dense method and its choice both read it); None if matrix-free."""
+        if self._norm1 is None and self.kind != "operator":
+            self._norm1 = float(self.shifted_norm1(0.0))
+        return self._norm1
+
     def shifted_norm1(self, shift):
         """‖A − shift·I‖₁ (max column sum of |entries|) as a 0-d tensor, None if matrix-free."""
         if self.kind == "dense":
-            eye = torch.eye(self.n, dtype=self.A.dtype, device=self.A.device)
-            return (self.A - shift * eye).abs().sum(0).max()
+            shifted = self.A if shift == 0 else self.A - shift * torch.eye(self.n, dtype=self.A.dtype, device=self.A.device)
+            return shifted.abs().sum(0).max()
         if self.kind == "sparse":
             rows, cols, values = self._coordinates()
             on_diagonal = rows == cols

@@ -82,34 +82,121 @@ def matrix_exp(A):
         precision. Matrices of a batch that need the same degree and scaling are computed
         together.
     """
+    return _exponential(A, None)
+
+
+def matrix_exp_times(A, B):
+    """exp(A) @ B for a square matrix or a batch of them, without forming exp(A) where that costs more.
+
+    The scaled polynomial T = T_d(A / 2^s) is applied to B 2^s times instead of being
+    squared s times where that is cheaper (:func:`_applying_is_cheaper`: thin B, few
+    squarings; at n = 100, B (100, 3) and s = 2, four products of 15 µs against two
+    squarings of 72 µs).
+
+    Parameters
+    ----------
+    A : (..., n, n) tensor
+        As for :func:`matrix_exp`.
+    B : (n, c) or (..., n, c) tensor
+        Of A's dtype and device; an (n, c) B serves every matrix of the batch.
+
+    Returns
+    -------
+    (..., n, c) tensor
+        exp(A) @ B, to the accuracy of :func:`matrix_exp` times ‖B‖.
+    """
+    return _exponential(A, B)
+
+
+def matrix_exp_column(A):
+    """exp(A)[..., :, 0] = exp(A) e_1 for a square matrix or a batch of them: (..., n).
+
+    :func:`matrix_exp_times` with B = e_1 (the Krylov coefficients and their checks).
+    """
+    first = torch.zeros((A.shape[-1], 1), dtype=A.dtype, device=A.device)
+    first[:1] = 1
+    return matrix_exp_times(A, first)[..., 0]
+
+
+def _exponential(A, B):
     if A.dim() < 2 or A.shape[-1] != A.shape[-2]:
         raise ValueError(f"matrix_exp needs square matrices (..., n, n), got shape {tuple(A.shape)}")
     n = A.shape[-1]
-    if A.numel() == 0:
-        return A.clone()
+    batch = A.shape[:-2]
+    if B is not None:
+        if B.dim() < 2 or B.shape[-2] != n:
+            raise ValueError(f"B must have shape (n, c) or (..., n, c) with n = {n}, got {tuple(B.shape)}")
+        B = B.expand(*batch, n, B.shape[-1])
+    shape = A.shape if B is None else B.shape
+    if A.numel() == 0 or (B is not None and B.numel() == 0):
+        return A.clone() if B is None else torch.zeros(shape, dtype=A.dtype, device=A.device)
     if n == 1:
-        return A.exp()
+        return A.exp() if B is None else A.exp() * B
     flat = A.reshape(-1, n, n)
+    right = None if B is None else B.reshape(-1, n, shape[-1])
     real_dtype = A.real.dtype if A.is_complex() else A.dtype
     thetas = _THETAS[torch.float32 if torch.finfo(real_dtype).bits <= 32 else torch.float64]
     plans = [_plan(norm, thetas) for norm in flat.abs().sum(-2).amax(-1).tolist()]
+    if len(plans) == 1:
+        # One matrix as a matrix: a 2-D product costs half a batched one of batch 1 (3 µs against 6.6 at n = 20).
+        return _evaluate(flat[0], *plans[0], thetas[-1], None if right is None else right[0]).reshape(shape)
     if len(set(plans)) == 1:
-        return _evaluate(flat, *plans[0]).reshape(A.shape)
-    result = torch.empty_like(flat)
+        return _evaluate(flat, *plans[0], thetas[-1], right).reshape(shape)
+    result = torch.empty((flat.shape[0],) + shape[-2:], dtype=A.dtype, device=A.device)
     for plan in set(plans):
         members = torch.tensor([i for i, other in enumerate(plans) if other == plan], device=A.device)
-        result[members] = _evaluate(flat[members], *plan)
-    return result.reshape(A.shape)
+        result[members] = _evaluate(flat[members], *plan, thetas[-1], None if right is None else right[members])
+    return result.reshape(shape)
 
 
-def _evaluate(A, degree, squarings):
-    """T_d(A / 2^s)^(2^s) for a batch (b, n, n) that shares one plan."""
+def _evaluate(A, degree, squarings, theta, B):
+    """T_d(A / 2^s)^(2^s), times B where B is given, for a batch (b, n, n) that shares one plan, or one (n, n) matrix.
+
+    For degree 18 the scaling is lowered matrix by matrix where the powers allow it
+    (:func:`_degree_18`), so the matrices of the batch may end with different s.
+    """
     if degree < 0:
-        return torch.full_like(A, math.nan)
-    exponential = _polynomial(A / 2.0**squarings if squarings else A, degree)
+        return torch.full(A.shape if B is None else B.shape, math.nan, dtype=A.dtype, device=A.device)
+    if degree == len(_THETAS[torch.float64]) - 1:
+        polynomial, per_matrix = _degree_18(A, squarings, theta)
+    else:
+        polynomial, per_matrix = _polynomial(A, degree), [0]
+    if len(set(per_matrix)) == 1:
+        return _powered(polynomial, per_matrix[0], B)
+    result = torch.empty(A.shape if B is None else B.shape, dtype=A.dtype, device=A.device)
+    for count in set(per_matrix):
+        members = torch.tensor([i for i, other in enumerate(per_matrix) if other == count], device=A.device)
+        result[members] = _powered(polynomial[members], count, None if B is None else B[members])
+    return result
+
+
+def _powered(T, squarings, B):
+    """T^(2^s), or T^(2^s) @ B by whichever of squaring and applying T to B costs less."""
+    batch = T.shape[0] if T.dim() == 3 else 1
+    if B is not None and squarings and _applying_is_cheaper(batch, T.shape[-1], B.shape[-1], squarings):
+        # Thin products run about twice as fast with the thin factor on the left, both row-major.
+        transposed = T.transpose(-1, -2).contiguous()
+        result = B.transpose(-1, -2).contiguous()
+        for _ in range(2**squarings):
+            result = result @ transposed
+        return result.transpose(-1, -2)
     for _ in range(squarings):
-        exponential = exponential @ exponential
-    return exponential
+        T = T @ T
+    return T if B is None else T @ B
+
+
+# A small product's fixed cost in multiply-adds (about 5 µs on the CPU), and the width
+# below which a product with a thin matrix costs as if it were this wide (it is bound by
+# reading the square one). Fitted to one thread of MKL: n = 7 … 129, batches of 1 … 20.
+_PRODUCT_OVERHEAD = 7e4
+_THIN_WIDTH = 8
+
+
+def _applying_is_cheaper(batch, n, columns, squarings):
+    """Whether 2^s products of T with an (n, c) block cost less than s squarings of T and one such product."""
+    thin = _PRODUCT_OVERHEAD + batch * n * n * max(columns, _THIN_WIDTH)
+    square = _PRODUCT_OVERHEAD + batch * n**3
+    return 2**squarings * thin < squarings * square + thin
 
 
 def _plan(norm, thetas):
@@ -122,8 +209,55 @@ def _plan(norm, thetas):
     return (len(thetas) - 1, max(0, math.ceil(math.log2(norm / thetas[-1]))))
 
 
+def _degree_18(A, squarings, theta):
+    """T_18(A / 2^s') for a batch (b, n, n) or one (n, n) matrix, and each matrix's s' ≤ s (a list).
+
+    s comes from ‖A‖₁; s' from α = max(‖A²‖₁^{1/2}, ‖A³‖₁^{1/3}) ≤ ‖A‖₁, on the powers
+    the polynomial needs anyway: the backward error of T_18 is a power series from
+    degree 19, bounded in terms of α as well as of ‖A‖₁ (Al-Mohy & Higham 2009, "A new
+    scaling and squaring algorithm for the matrix exponential", Theorem 4.2, p = 2, for
+    series from degree p(p − 1) on). A non-normal A has α well below ‖A‖₁: randn(100, 100)/10
+    has ‖A‖₁ = 9.6 and α = 3.1, s' = 2 instead of 4. The powers of A/2^s are scaled
+    back by powers of two, exactly. Only from n = ``_ALPHA_MIN_SIZE`` on.
+    """
+    X = A / 2.0**squarings if squarings else A
+    X2 = X @ X
+    X3 = X2 @ X
+    per_matrix = [squarings] * (A.shape[0] if A.dim() == 3 else 1)
+    if squarings and A.shape[-1] >= _ALPHA_MIN_SIZE:
+        norms2 = X2.abs().sum(-2).amax(-1).reshape(-1).tolist()
+        norms3 = X3.abs().sum(-2).amax(-1).reshape(-1).tolist()
+        per_matrix = [squarings - _spare_squarings(max(a**0.5, b ** (1 / 3)), theta, squarings) for a, b in zip(norms2, norms3)]
+        if any(count != squarings for count in per_matrix):
+            factors = [2.0 ** (squarings - count) for count in per_matrix]
+            if A.dim() == 2:
+                factor = factors[0]
+            else:
+                factor = torch.tensor(factors, dtype=X.real.dtype, device=X.device).to(X.dtype)[:, None, None]
+            X, X2, X3 = X * factor, X2 * factor**2, X3 * factor**3
+    identity = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
+    B = _combinations(_T18, torch.stack([identity.expand_as(X), X, X2, X3, X3 @ X3]))
+    A9 = B[0] @ B[4] + B[3]
+    return B[1] + (B[2] + A9) @ A9, per_matrix
+
+
+# Below this n the two norms of α cost more than the squarings they may save (each a
+# product that costs little more than its call).
+_ALPHA_MIN_SIZE = 64
+
+
+def _spare_squarings(alpha, theta, squarings):
+    """The largest j ≤ s with α·2^j ≤ θ (α ≤ θ: the powers are of A / 2^s)."""
+    if not alpha > 0:
+        return squarings
+    spare = min(squarings, max(0, math.floor(math.log2(theta / alpha))))
+    while spare and alpha * 2.0**spare > theta:
+        spare -= 1
+    return spare
+
+
 def _polynomial(A, degree):
-    """T_d(A) for a batch (b, n, n), d the degree of index ``degree`` (see :func:`_plan`)."""
+    """T_d(A) for a batch (b, n, n), d the degree of index ``degree`` < 5 (see :func:`_plan`; 18 is :func:`_degree_18`)."""
     identity = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
     if degree == 0:
         return A + identity
@@ -138,21 +272,10 @@ def _polynomial(A, degree):
         A4 = A2 @ (c["x1"] * A + c["x2"] * A2)
         A8 = (_X3 * A2 + A4) @ (c["x4"] * identity + c["x5"] * A + c["x6"] * A2 + c["x7"] * A4)
         return identity + A + c["y2"] * A2 + A8
-    if degree == 4:
-        B = _combinations(_T12, _powers(A, identity, 4))
-        A6 = B[2] + B[3] @ B[3]
-        return B[0] + (B[1] + A6) @ A6
-    B = _combinations(_T18, _powers(A, identity, 5))
-    A9 = B[0] @ B[4] + B[3]
-    return B[1] + (B[2] + A9) @ A9
-
-
-def _powers(A, identity, count):
-    """(count, …, n, n): I, A, A², A³ and, for count 5, A⁶."""
     A2 = A @ A
-    A3 = A2 @ A
-    powers = [identity.expand_as(A), A, A2, A3] + ([A3 @ A3] if count == 5 else [])
-    return torch.stack(powers)
+    B = _combinations(_T12, torch.stack([identity.expand_as(A), A, A2, A2 @ A]))
+    A6 = B[2] + B[3] @ B[3]
+    return B[0] + (B[1] + A6) @ A6
 
 
 def _combinations(coefficients, powers):

@@ -91,6 +91,10 @@ def _check_finite(name, values):
     if values.is_complex():
         # Both parts on the real view (no |z| pass); detach() makes a CSR's values viewable.
         values = torch.view_as_real(values.detach().resolve_conj())
+    # A finite sum clears the usual operand in one reduction with no temporary (NaN and inf
+    # propagate); only a sum that overflows takes the elementwise test.
+    if math.isfinite(float(values.detach().sum())):
+        return
     if not bool(torch.isfinite(values).all()):
         raise ValueError(f"{name} contains NaN or inf")
 

@@ -10,7 +10,7 @@ from typing import Optional
 import torch
 
 from . import workspace
-from .matrix_exponential import matrix_exp
+from .matrix_exponential import matrix_exp_column
 
 
 @dataclass
@@ -28,7 +28,7 @@ class Step:
 
     def coefficients(self, sign, offset):
         """β exp(sign·offset·H) e_1 (size,) float64: X(start + offset) = Σ_i c_i V_i."""
-        return matrix_exp(sign * offset * self.H)[:, 0] * self.beta
+        return matrix_exp_column(sign * offset * self.H) * self.beta
 
 
 class Trajectory:
