@@ -1,8 +1,10 @@
 r"""exp(A) of small dense matrices (…, n, n) by scaling and squaring an optimised Taylor polynomial.
 
-With s = max(0, ⌈log₂(‖A‖₁ / θ_18)⌉),
+With s = max(0, ⌈log₂(α / θ_18)⌉), α = ‖A‖₁ (or, from n = 64 on, the smaller
+max(‖A²‖₁^{1/2}, ‖A³‖₁^{1/3}), from the powers the polynomial needs anyway: see
+:func:`_degree_18`),
 
-    exp(A) ≈ T_d(A / 2^s)^(2^s),
+    exp(A) ≈ T_d(A / 2^s)^(2^s),      exp(A) B ≈ T_d(A / 2^s) ⋯ T_d(A / 2^s) B,
 
 T_d the Taylor polynomial of degree d ∈ {1, 2, 4, 8, 12, 18}, the lowest whose θ_d (the
 norm up to which its truncation error is below the unit roundoff) covers ‖A‖₁ (each matrix
@@ -14,11 +16,16 @@ agree with the Taylor series through A⁸ (torch 2.13 has x3, which misses the c
 of A⁵ … A⁸ by up to 8e-4 and errs by up to ~2·10⁴ ε in float64 at 1-norms in
 (3.4e-4, 0.05]), and less bookkeeping per call:
 one thread, 7 × 7 0.16 against 0.17–0.28 ms, 45 × 45 0.31 against 0.38 ms, 100 × 100
-(‖A‖₁ = 10) 0.90 against 1.20 ms.
+(‖A‖₁ = 10) 0.90 against 1.20 ms. The right-hand form (:func:`matrix_exp_times`) applies
+the scaled polynomial to a thin B 2^s times where that costs less than s squarings; with
+the lower scaling it takes exp(A) B for randn(100, 100)/10 and B (100, 3) in 15–19% less
+time than the previous version's exp(A) @ B, 5–13% less at n = 7 … 40 (one thread,
+in-process alternation), with errors of 3e-15 against 1.2e-14.
 
 The small exponentials of the Krylov steps, their error checks and adjoints, and the dense
-method all go through :func:`matrix_exp`. It is not taped: callers run it on detached
-tensors (the gradients of ``expm_multiply`` have their own adjoints).
+method all go through :func:`matrix_exp`, :func:`matrix_exp_times` or
+:func:`matrix_exp_column`. None is taped: callers run them on detached tensors (the
+gradients of ``expm_multiply`` have their own adjoints).
 """
 import math
 
