@@ -253,3 +253,23 @@ def test_rotation_fans_equal_corner_graph_fans_on_real_meshes(name):
     topo = topology.edge_topology(faces)
     expected = topology._corner_graph_fan_count(faces, len(vertices), topo)
     assert torch.equal(topology._rotation_fan_count(faces, len(vertices), topo), expected)
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_two_face_edges_and_their_half_edges_match_a_loop_over_the_edges(closed):
+    # A closed mesh takes the views of every edge's pair; an open one the search for
+    # two-face edges: both must list each two-face edge's half-edges, lower id first.
+    from torchflow import meshes
+
+    faces = meshes.icosphere(2).faces.long()
+    if not closed:
+        faces = faces[5:]
+    topo = topology.edge_topology(faces)
+    edge_ids, first, second = topology._two_face_halfedges(topo)
+    expected = [
+        (e, topo.halfedges_by_edge[start].item(), topo.halfedges_by_edge[start + 1].item())
+        for e, (start, count) in enumerate(zip(topo.edge_start.tolist(), topo.edge_face_count.tolist()))
+        if count == 2
+    ]
+    assert list(zip(edge_ids.tolist(), first.tolist(), second.tolist())) == expected
+    assert all(a < b for _, a, b in expected) and (len(expected) == topo.n_edges) == closed

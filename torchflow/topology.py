@@ -205,7 +205,11 @@ def _two_face_halfedges(topo: EdgeTopology) -> Tuple[torch.Tensor, torch.Tensor,
 
 def _pairs(counts, edge_start, halfedges_by_edge) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`_two_face_halfedges` from the arrays of an :class:`EdgeTopology`: the two half-edges
-    of such an edge sit next to each other in ``halfedges_by_edge``."""
+    of such an edge sit next to each other in ``halfedges_by_edge``. Where every edge has
+    two (a closed surface), they are its even and odd entries, as views."""
+    if 2 * counts.numel() == halfedges_by_edge.numel() and bool((counts == 2).all()):
+        pairs = halfedges_by_edge.view(-1, 2)
+        return torch.arange(counts.numel(), device=counts.device), pairs[:, 0], pairs[:, 1]
     edge_ids = (counts == 2).nonzero().flatten()
     starts = edge_start.index_select(0, edge_ids)
     # One buffer for both, on huge pages where they pay (see _pages).
