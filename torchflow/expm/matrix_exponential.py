@@ -118,14 +118,15 @@ def matrix_exp_times(A, B):
 def matrix_exp_column(A):
     """exp(A)[..., :, 0] = exp(A) e_1 for a square matrix or a batch of them: (..., n).
 
-    :func:`matrix_exp_times` with B = e_1 (the Krylov coefficients and their checks).
+    :func:`matrix_exp_times` with B = e_1 (the Krylov coefficients and their checks),
+    e_1 made only where the polynomial is applied to it: elsewhere the column is read off
+    exp(A), as making e_1 and the product with it cost five small operations (50 µs at n = 19).
     """
-    first = torch.zeros((A.shape[-1], 1), dtype=A.dtype, device=A.device)
-    first[:1] = 1
-    return matrix_exp_times(A, first)[..., 0]
+    return _exponential(A, None, first_column=True)[..., 0]
 
 
-def _exponential(A, B):
+def _exponential(A, B, first_column=False):
+    """exp(A), exp(A) @ B, or exp(A) e_1 as (..., n, 1) with ``first_column``."""
     if A.dim() < 2 or A.shape[-1] != A.shape[-2]:
         raise ValueError(f"matrix_exp needs square matrices (..., n, n), got shape {tuple(A.shape)}")
     n = A.shape[-1]
@@ -134,61 +135,73 @@ def _exponential(A, B):
         if B.dim() < 2 or B.shape[-2] != n:
             raise ValueError(f"B must have shape (n, c) or (..., n, c) with n = {n}, got {tuple(B.shape)}")
         B = B.expand(*batch, n, B.shape[-1])
-    shape = A.shape if B is None else B.shape
-    if A.numel() == 0 or (B is not None and B.numel() == 0):
-        return A.clone() if B is None else torch.zeros(shape, dtype=A.dtype, device=A.device)
+    width = n if B is None and not first_column else 1 if first_column else B.shape[-1]
+    shape = (*batch, n, width)
+    if A.numel() == 0 or width == 0:
+        return torch.zeros(shape, dtype=A.dtype, device=A.device) if width != n else A.clone()
     if n == 1:
         return A.exp() if B is None else A.exp() * B
     flat = A.reshape(-1, n, n)
-    right = None if B is None else B.reshape(-1, n, shape[-1])
+    right = None if B is None else B.reshape(-1, n, width)
     real_dtype = A.real.dtype if A.is_complex() else A.dtype
     thetas = _THETAS[torch.float32 if torch.finfo(real_dtype).bits <= 32 else torch.float64]
     plans = [_plan(norm, thetas) for norm in flat.abs().sum(-2).amax(-1).tolist()]
     if len(plans) == 1:
         # One matrix as a matrix: a 2-D product costs half a batched one of batch 1 (3 µs against 6.6 at n = 20).
-        return _evaluate(flat[0], *plans[0], thetas[-1], None if right is None else right[0]).reshape(shape)
+        one = _evaluate(flat[0], *plans[0], thetas[-1], None if right is None else right[0], first_column)
+        return one.reshape(shape)
     if len(set(plans)) == 1:
-        return _evaluate(flat, *plans[0], thetas[-1], right).reshape(shape)
-    result = torch.empty((flat.shape[0],) + shape[-2:], dtype=A.dtype, device=A.device)
+        return _evaluate(flat, *plans[0], thetas[-1], right, first_column).reshape(shape)
+    result = torch.empty((flat.shape[0], n, width), dtype=A.dtype, device=A.device)
     for plan in set(plans):
         members = torch.tensor([i for i, other in enumerate(plans) if other == plan], device=A.device)
-        result[members] = _evaluate(flat[members], *plan, thetas[-1], None if right is None else right[members])
+        result[members] = _evaluate(flat[members], *plan, thetas[-1], None if right is None else right[members], first_column)
     return result.reshape(shape)
 
 
-def _evaluate(A, degree, squarings, theta, B):
-    """T_d(A / 2^s)^(2^s), times B where B is given, for a batch (b, n, n) that shares one plan, or one (n, n) matrix.
+def _evaluate(A, degree, squarings, theta, B, first_column):
+    """T_d(A / 2^s)^(2^s), times B or e_1 where asked, for a batch (b, n, n) that shares one plan, or one (n, n) matrix.
 
     For degree 18 the scaling is lowered matrix by matrix where the powers allow it
     (:func:`_degree_18`), so the matrices of the batch may end with different s.
     """
+    width = 1 if first_column else A.shape[-1] if B is None else B.shape[-1]
     if degree < 0:
-        return torch.full(A.shape if B is None else B.shape, math.nan, dtype=A.dtype, device=A.device)
+        return torch.full((*A.shape[:-1], width), math.nan, dtype=A.dtype, device=A.device)
     if degree == len(_THETAS[torch.float64]) - 1:
         polynomial, per_matrix = _degree_18(A, squarings, theta)
     else:
         polynomial, per_matrix = _polynomial(A, degree), [0]
     if len(set(per_matrix)) == 1:
-        return _powered(polynomial, per_matrix[0], B)
-    result = torch.empty(A.shape if B is None else B.shape, dtype=A.dtype, device=A.device)
+        return _powered(polynomial, per_matrix[0], B, first_column)
+    result = torch.empty((*A.shape[:-1], width), dtype=A.dtype, device=A.device)
     for count in set(per_matrix):
         members = torch.tensor([i for i, other in enumerate(per_matrix) if other == count], device=A.device)
-        result[members] = _powered(polynomial[members], count, None if B is None else B[members])
+        result[members] = _powered(polynomial[members], count, None if B is None else B[members], first_column)
     return result
 
 
-def _powered(T, squarings, B):
-    """T^(2^s), or T^(2^s) @ B by whichever of squaring and applying T to B costs less."""
+def _powered(T, squarings, B, first_column):
+    """T^(2^s), or T^(2^s) @ B (B = e_1 for ``first_column``), by whichever of squaring
+    and applying T to B costs less."""
+    width = 1 if first_column else None if B is None else B.shape[-1]
     batch = T.shape[0] if T.dim() == 3 else 1
-    if B is not None and squarings and _applying_is_cheaper(batch, T.shape[-1], B.shape[-1], squarings):
+    if width is not None and squarings and _applying_is_cheaper(batch, T.shape[-1], width, squarings):
+        if first_column:
+            # e_1ᵀ as a row of the transposed form below.
+            result = torch.zeros((*T.shape[:-2], 1, T.shape[-1]), dtype=T.dtype, device=T.device)
+            result[..., 0] = 1
+        else:
+            result = B.transpose(-1, -2).contiguous()
         # Thin products run about twice as fast with the thin factor on the left, both row-major.
         transposed = T.transpose(-1, -2).contiguous()
-        result = B.transpose(-1, -2).contiguous()
         for _ in range(2**squarings):
             result = result @ transposed
         return result.transpose(-1, -2)
     for _ in range(squarings):
         T = T @ T
+    if first_column:
+        return T[..., :1]
     return T if B is None else T @ B
 
 
