@@ -33,8 +33,10 @@ M's products: for Hermitian A, A's own; for skew-Hermitian A, those of iA
 (:meth:`~.linear_operator.Operator.rotated`: a complex CSR A = −iH with H real becomes
 the real H, applied to the real view of the blocks, no complex multiply pass). The
 inner products and updates run on the real views of the blocks (with real coefficients
-the recurrence is real-linear): a dot product for α_j, one ``addmv`` over the two
-previous blocks (adjacent rows of the buffer), a norm and a scaling per block. The
+the recurrence is real-linear): a dot product for α_j, two axpys (the previous blocks,
+each split over torch's threads), a norm and a scaling per block, on views made once
+(the Schrödinger example's 254 blocks: 33 against 52 ms a call outside the products,
+where one ``addmv``, a coefficient tensor and fresh views cost as much as the arithmetic). The
 scalars go to the host (two syncs per block, cheap on the CPU; the products dominate on
 a GPU), and H is written when it is read. (β_j² = ‖W‖² − α_j² − β_{j−1}² from the same
 pass as α_j would save two passes, but it amplifies the normalisation error by about
@@ -80,6 +82,9 @@ class Lanczos(Arnoldi):
         # Real views of the blocks: the recurrence is real-linear (real α_j, β_j).
         real = torch.view_as_real(self.V) if self.V.is_complex() else self.V
         self.flat = real.reshape(m_max + 1, -1)
+        # The blocks and their flat real views made once: a view costs a few µs, and each
+        # block's recurrence takes several (the Schrödinger example: 254 blocks a call).
+        self.blocks, self.rows = self.V.unbind(0), self.flat.unbind(0)
         self._eigen = None
 
     def like(self, buffer):
@@ -121,7 +126,7 @@ class Lanczos(Arnoldi):
     def _real_dual(self, j):
         """The flat real vector whose dot product with a flat real block is Re⟨V_j, ·⟩_w."""
         if self.real_weights is None:
-            return self.flat[j]
+            return self.rows[j]
         view = torch.view_as_real(self.V[j]) if self.V.is_complex() else self.V[j]
         return (view * self.real_weights).reshape(-1)
 
@@ -130,15 +135,14 @@ class Lanczos(Arnoldi):
         reorthogonalisation (``window=None``, CGS2 against the whole basis)."""
         j = self.size
         self._eigen = None
-        self.product.matmul_into(self.V[j], self.V[j + 1])
-        flat = self.flat[j + 1]
+        self.product.matmul_into(self.blocks[j], self.blocks[j + 1])
+        flat = self.rows[j + 1]
         alpha = float(torch.dot(self._real_dual(j), flat))
-        if j == 0:
-            flat.add_(self.flat[0], alpha=-alpha)
-        else:
-            # One pass over the two previous blocks (adjacent rows of the buffer).
-            coefficients = torch.tensor([self.betas[j - 1], alpha], dtype=flat.dtype, device=flat.device)
-            flat.addmv_(self.flat[j - 1:j + 1].T, coefficients, alpha=-1)
+        # Two axpys with the scalars as they are (torch splits each over the threads; one
+        # addmv over the two blocks runs on one, and needs its coefficients as a tensor).
+        flat.add_(self.rows[j], alpha=-alpha)
+        if j:
+            flat.add_(self.rows[j - 1], alpha=-self.betas[j - 1])
         if window is None:
             # Hermitian products (complex blocks): the rounding has components along i·V_i too.
             n, k = self.V.shape[1:]
@@ -163,7 +167,7 @@ class Lanczos(Arnoldi):
         against 0.06 ms for ``vector_norm`` at 65536 complex entries; neither rescales, so
         both leave the float range alike); float32 keeps ``vector_norm``'s more accurate
         summation."""
-        flat = self.flat[j]
+        flat = self.rows[j]
         if self.real_weights is not None or flat.dtype != torch.float64:
             return float(self.norm(self.V[j]))
         return math.sqrt(float(torch.dot(flat, flat)))
