@@ -163,14 +163,15 @@ def _one_ring_pattern(mesh):
                   - gather_rows(torch.cumsum(n_upper, 0) - n_upper, lower))
     # A stable sort by `upper` orders the edges by (upper, lower): row `upper`'s lower neighbours.
     # (On 32-bit keys where they fit: half the bytes to move, about twice as fast on the CPU.)
-    by_upper = torch.sort(upper.to(index_dtype), stable=True).indices
+    upper_index = upper.to(index_dtype)
+    by_upper = torch.sort(upper_index, stable=True).indices
     upper_sorted = gather_rows(upper, by_upper)
     rank = edge_id - gather_rows(torch.cumsum(n_lower, 0) - n_lower, upper_sorted)
     lower_slot = torch.empty_like(edge_id).index_copy_(0, by_upper, gather_rows(row_start, upper_sorted) + rank)
     diagonal_slot = row_start + n_lower
 
     col = torch.empty(nnz, dtype=index_dtype, device=device)
-    col.index_copy_(0, upper_slot, upper.to(index_dtype)).index_copy_(0, lower_slot, lower.to(index_dtype))
+    col.index_copy_(0, upper_slot, upper_index).index_copy_(0, lower_slot, lower.to(index_dtype))
     referenced = has_diagonal.nonzero().flatten()
     col.index_copy_(0, gather_rows(diagonal_slot, referenced), referenced.to(index_dtype))
 
@@ -184,18 +185,23 @@ def _one_ring_pattern(mesh):
     terms = torch.full((faces_per_edge, nnz), zero, dtype=term_dtype, device=device)
     # Row k: the k-th face's term of every edge, written to the edge's upper then lower slot.
     edge_slots = torch.cat([upper_slot, lower_slot])
+    # On a closed surface every edge has two faces, its half-edges the pairs of the table.
+    paired = topo.halfedges_by_edge.view(-1, 2) if 2 * topo.n_edges == n_half_edges and faces_per_edge == 2 else None
     for k in range(faces_per_edge):
-        # Every edge has a first face; a k-th one only where it has that many.
-        position = topo.edge_start + k
-        if k:
-            position.clamp_max_(n_half_edges - 1)
-        half_edge = gather_rows(topo.halfedges_by_edge, position).to(term_dtype)
+        if paired is not None:
+            half_edge = paired[:, k].to(term_dtype)
+        else:
+            # Every edge has a first face; a k-th one only where it has that many.
+            position = topo.edge_start + k
+            if k:
+                position.clamp_max_(n_half_edges - 1)
+            half_edge = gather_rows(topo.halfedges_by_edge, position).to(term_dtype)
         # A half-edge that runs lower -> upper has its tail in row `lower`: the upper slot takes its
         # tail-row term (at h), the lower slot its head-row term (at 3|F| + h); the other way round
         # where it runs down.
         runs_up = gather_rows(forward, half_edge)
         term = half_edge.repeat(2).add_(torch.cat([~runs_up, runs_up]).to(term_dtype), alpha=n_half_edges)
-        if k:
+        if k and paired is None:
             term.masked_fill_((topo.edge_face_count <= k).repeat(2), zero)
         terms[k].index_copy_(0, edge_slots, term)
     diagonal = DiagonalSlots(slot=gather_rows(diagonal_slot, referenced), vertex=referenced)
