@@ -131,14 +131,13 @@ def _repeated_index_mask(faces: torch.Tensor) -> torch.Tensor:
     return (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
 
 
-def _bbox_diag(extents: List[torch.Tensor], vertices: torch.Tensor, faces: torch.Tensor) -> float:
-    """Bounding-box diagonal of the referenced vertices with finite positions, from each
-    coordinate's extent over the face corners (0-d each; :func:`_face_vectors`)."""
-    extent = torch.stack(extents)
+def _bbox_diag(corners: torch.Tensor) -> float:
+    """Bounding-box diagonal of the finite ones of the face corners, (3, 3F) by coordinate: of the
+    referenced vertices with finite positions."""
+    # Row by row: aminmax along a dimension is several times slower on the CPU.
+    extent = torch.stack([highest - lowest for lowest, highest in map(torch.aminmax, corners)])
     if not bool(torch.isfinite(extent).all()):
-        points = vertices.detach().double()
-        counted = torch.isfinite(points).all(dim=1).index_select(0, faces.reshape(-1))
-        corners = points.index_select(0, faces.reshape(-1)).t()
+        counted = torch.isfinite(corners).all(dim=0)
         # Masked in place of a compaction (a copy of the corners): the others are ±inf, never extremes.
         extent = torch.where(counted, corners, -math.inf).amax(1) - torch.where(counted, corners, math.inf).amin(1)
         if not bool(torch.isfinite(extent).all()):
@@ -151,36 +150,28 @@ def _face_vectors(vertices: torch.Tensor, faces: torch.Tensor) -> Tuple[torch.Te
     (x1 − x0) × (x2 − x0), whose norm is twice the face area; and the mesh scale, :func:`_bbox_diag`.
 
     Each on its own buffer from :func:`torchflow._pages.empty` (a mesh keeps the cross product).
-    The corners are gathered a coordinate at a time from a (3, V) copy of the positions,
-    into one (3F,) buffer that each coordinate reuses: at millions of vertices three
-    gathers from separate coordinate arrays take half the time of one of rows of three
-    (fewer cache misses), and a buffer per coordinate would be 2 × 8 MB more fresh pages
-    at 163842 vertices. Each coordinate's corners give its extent for the bounding box.
+    The corners are gathered once, a coordinate at a time from a (3, V) copy of the positions:
+    at millions of vertices three gathers from separate coordinate arrays take half the time of
+    one of rows of three (fewer cache misses), and the (3, 3F) corners serve the bounding box's
+    row-wise reductions.
     """
     n_faces = faces.shape[0]
     points = vertices.detach().t().double().contiguous()
-    corners_of_faces = faces.reshape(-1)
 
     def buffer(*shape):
         return _pages.empty(shape, dtype=torch.float64, device=vertices.device)
 
-    corners = buffer(3 * n_faces)
+    corners = buffer(3, 3 * n_faces)
+    for coordinate, column in zip(points, corners):
+        torch.index_select(coordinate, 0, faces.reshape(-1), out=column)
+    # (3, F) each: coordinate by face.
+    x0, x1, x2 = corners.view(3, n_faces, 3).unbind(2)
     from_last, to_second, cross = buffer(n_faces, 3), buffer(n_faces, 3), buffer(n_faces, 3)
-    extents = []
-    for c, coordinate in enumerate(points):
-        torch.index_select(coordinate, 0, corners_of_faces, out=corners)
-        # (F,) each: this coordinate of every face's corners.
-        x0, x1, x2 = corners.view(n_faces, 3).unbind(1)
-        torch.sub(x0, x2, out=from_last[:, c])
-        torch.sub(x1, x0, out=to_second[:, c])
-        lowest, highest = torch.aminmax(corners)
-        extents.append(highest - lowest)
-    del corners
-    bbox_diag = _bbox_diag(extents, vertices, faces)
-    # (x1 − x0) × (x2 − x0), the mesh's own _face_cross formula, as −((x1 − x0) × (x0 − x2)):
-    # x2 − x0 is exactly −(x0 − x2), and negating one factor negates every product and
-    # difference of the cross product exactly (with or without fused multiply-adds).
-    torch.linalg.cross(to_second, from_last, dim=1, out=cross).neg_()
+    torch.sub(x0, x2, out=from_last.t())
+    torch.sub(x1, x0, out=to_second.t())
+    bbox_diag = _bbox_diag(corners)
+    # x2 − x0 (exactly −from_last) in the spent x1 row: the mesh's own _face_cross formula.
+    torch.linalg.cross(to_second, torch.sub(x2, x0, out=x1).t(), dim=1, out=cross)
     return from_last, to_second, cross, bbox_diag
 
 
