@@ -464,3 +464,14 @@ def test_workspace_replace_frees_the_largest_buffer_that_is_too_small():
     assert workspace.take(40, torch.float64, "cpu").numel() == 40  # without replace nothing is freed
     assert [b.numel() for b in workspace._POOL[(torch.float64, torch.device("cpu"))]] == [10]
     release_workspace()
+
+
+def test_finite_entries_whose_sum_overflows_are_accepted_and_a_nan_among_them_is_not():
+    # The finiteness check is one sum; a sum that overflows (finite entries near the
+    # largest float) must fall back to the elementwise test, not refuse the input.
+    huge = torch.full((4, 2), 1e308, dtype=torch.float64)
+    result = expm_multiply(torch.zeros(4, 4, dtype=torch.float64), huge, 1.0)
+    torch.testing.assert_close(result, huge)
+    huge[2, 1] = float("nan")
+    with pytest.raises(ValueError, match="B contains NaN or inf"):
+        expm_multiply(torch.zeros(4, 4, dtype=torch.float64), huge, 1.0)

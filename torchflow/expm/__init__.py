@@ -184,10 +184,11 @@ def expm_multiply(
     else:
         result, info = chosen_method.solve(problem, tolerance, **options)
     info.chosen = chosen
-    # One reduction instead of an elementwise test: the sum is finite iff every entry is
-    # (short of entries near the largest float, which count as an overflow too).
+    # One reduction clears the usual result; only a sum that overflows (finite entries near
+    # the largest float) takes the elementwise test.
     estimate = info.error_estimate
-    if not bool(torch.isfinite(result.sum())) or (estimate is not None and not math.isfinite(estimate)):
+    overflowed = not bool(torch.isfinite(result.sum())) and not bool(torch.isfinite(result).all())
+    if overflowed or (estimate is not None and not math.isfinite(estimate)):
         info.error_estimate = float("inf")
         warnings.warn(
             f"expm_multiply ({method}, {str(problem.dtype).replace('torch.', '')}): the result has NaN or inf "
