@@ -69,7 +69,8 @@ def test_a_batch_of_mixed_norms_is_each_matrix_on_its_own():
     batch = matrix_exp(A.view(7, 1, 5, 5))
     assert batch.shape == (7, 1, 5, 5)
     for i in range(len(scales)):
-        assert torch.equal(batch[i, 0], matrix_exp(A[i]))
+        # Same plan, same operations (a single matrix runs on 2-D products, the batch on batched ones).
+        torch.testing.assert_close(batch[i, 0], matrix_exp(A[i]), rtol=1e-14, atol=1e-15)
         exact = scipy.linalg.expm(A[i].numpy())
         assert np.abs(batch[i, 0].numpy() - exact).max() <= 1e-13 * max(1.0, scales[i]) * np.abs(exact).max()
 
@@ -181,7 +182,7 @@ def test_a_batch_of_exponentials_times_one_block_is_each_on_its_own():
     batch = matrix_exp_times(A, B)
     assert batch.shape == (5, 80, 2)
     for i in range(len(scales)):
-        torch.testing.assert_close(batch[i], matrix_exp_times(A[i], B), rtol=0, atol=0)
+        torch.testing.assert_close(batch[i], matrix_exp_times(A[i], B), rtol=1e-14, atol=1e-15)
         exact = scipy.linalg.expm(A[i].numpy()) @ B.numpy()
         assert np.abs(batch[i].numpy() - exact).max() <= 1e-13 * max(1.0, scales[i]) * np.abs(exact).max()
     torch.testing.assert_close(matrix_exp_column(A), matrix_exp(A)[..., 0], rtol=1e-13, atol=1e-13)
