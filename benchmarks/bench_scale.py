@@ -11,8 +11,14 @@ Then a new field on the known mesh (``flowlines`` again, median of 3 calls), ren
 of a subsample of the flowlines) and saving (``Flowlines.save`` to .npz). scipy's
 ``expm_multiply`` on the same D_v and grid runs alongside up to ``--scipy-max`` vertices.
 
+``--order``: the icosphere in its own hierarchical numbering (``subdivision``: each level's
+midpoints after all older vertices, neighbours far apart in memory) and/or renumbered by
+:func:`torchflow.spatially_ordered` before the job (``spatial``: a mesh that comes in spatial
+order, as most scans do; the renumbering's own time is reported beside the job, not in it).
+
     python benchmarks/bench_scale.py                                   # all sizes, 3 repeats
     python benchmarks/bench_scale.py --sizes 10242 40962 --repeats 1   # quick
+    python benchmarks/bench_scale.py --sizes 2621442 --order subdivision spatial --scipy-max 0
     python benchmarks/bench_scale.py --threads 1 --clock cpu           # on a machine others load too
     THP_MEM_ALLOC_ENABLE=1 python benchmarks/bench_scale.py            # torch's huge-page allocation, as the CLI
 """
@@ -43,8 +49,8 @@ def _peak_gb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
-def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall"):
-    """One process, one size: every stage's time and the peak RSS after it (a JSON line).
+def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall", order="subdivision"):
+    """One process, one size, one vertex order: every stage's time and the peak RSS after it (a JSON line).
 
     ``clock="cpu"`` times the process's CPU time instead of the wall clock: on a shared,
     overloaded machine (more runnable threads than cores) the wall clock mostly measures the
@@ -56,11 +62,16 @@ def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall"):
         torch.set_num_threads(threads)
     now = time.process_time if clock == "cpu" else time.perf_counter
 
-    from torchflow import CovariantDerivative, TriMesh, fields, flowlines, meshes
+    from torchflow import CovariantDerivative, TriMesh, fields, flowlines, meshes, spatially_ordered
     from torchflow.expm import expm_multiply
     from torchflow.flow import escaped_flowlines
 
     generated = meshes.icosphere(LEVELS[n_vertices])
+    renumbering = None
+    if order == "spatial":
+        start = now()
+        generated = spatially_ordered(TriMesh(generated.vertices, generated.faces, validate=False), validate=False).mesh
+        renumbering = now() - start
     V, F = generated.vertices.clone(), generated.faces.clone()
     del generated
     seconds, peak = {}, {}
@@ -113,7 +124,7 @@ def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall"):
         scipy.sparse.linalg.expm_multiply(matrix, mesh.vertices.numpy(), start=0.0, stop=t, num=30, endpoint=True)
         scipy_seconds = now() - start
     print(json.dumps({
-        "n_vertices": n_vertices, "seconds": seconds, "peak_gb": peak, "scipy": scipy_seconds,
+        "n_vertices": n_vertices, "order": order, "renumbering": renumbering, "seconds": seconds, "peak_gb": peak, "scipy": scipy_seconds,
         "products": info.matvecs, "steps": info.accepted_steps, "m_max": info.krylov_m_max,
         "m_max_reason": info.krylov_m_max_reason, "products_again": lines.info.matvecs,
     }))
@@ -121,7 +132,9 @@ def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall"):
 
 def _median_rows(runs):
     first = runs[0]
-    row = {key: first[key] for key in ("n_vertices", "products", "steps", "m_max", "m_max_reason", "products_again")}
+    row = {key: first[key] for key in ("n_vertices", "order", "products", "steps", "m_max", "m_max_reason", "products_again")}
+    renumberings = [run["renumbering"] for run in runs if run["renumbering"] is not None]
+    row["renumbering"] = statistics.median(renumberings) if renumberings else None
     for key in ("seconds", "peak_gb"):
         row[key] = {stage: statistics.median(run[key][stage] for run in runs) for stage in first[key]}
     scipy_runs = [run["scipy"] for run in runs if run["scipy"] is not None]
@@ -136,6 +149,8 @@ def main(argv=None):
     parser.add_argument("--scipy-max", type=int, default=655362, help="largest |V| to run scipy on")
     parser.add_argument("--no-render", action="store_true")
     parser.add_argument("--no-save", action="store_true")
+    parser.add_argument("--order", nargs="+", choices=["subdivision", "spatial"], default=["subdivision"],
+                        help="the icosphere's vertex numbering: its own, and/or renumbered in spatial order")
     parser.add_argument("--threads", type=int, help="torch threads in each process (default: torch's)")
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                         help="time stages by the wall clock, or by the process's CPU time (for loaded machines)")
@@ -144,35 +159,38 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.child:
         warnings.simplefilter("ignore")
-        run_child(args.child, args.scipy_max, not args.no_render, not args.no_save, args.threads, args.clock)
+        run_child(args.child, args.scipy_max, not args.no_render, not args.no_save, args.threads, args.clock, args.order[0])
         return None
     args.out.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()[0]
     rows = []
-    for size in args.sizes:
+    for size, order in [(size, order) for size in args.sizes for order in args.order]:
         runs = []
         for repeat in range(args.repeats):
-            command = [sys.executable, __file__, "--child", str(size), "--scipy-max", str(args.scipy_max)]
+            command = [sys.executable, __file__, "--child", str(size), "--scipy-max", str(args.scipy_max), "--order", order]
             command += ["--no-render"] * args.no_render + ["--no-save"] * args.no_save + ["--clock", args.clock]
             command += ["--threads", str(args.threads)] if args.threads else []
             done = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ))
             if done.returncode:
                 raise SystemExit(f"|V| = {size} failed:\n{done.stderr}")
             runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
-            print(f"|V| = {size}, run {repeat + 1}/{args.repeats} done", file=sys.stderr)
+            print(f"|V| = {size}, {order} order, run {repeat + 1}/{args.repeats} done", file=sys.stderr)
         rows.append(_median_rows(runs))
     import torch
 
     from torchflow.viz.plots import plot_series
 
-    sizes = [row["n_vertices"] for row in rows]
     stages = STAGES + [s for s in LATER if s in rows[0]["seconds"]]
-    series = {stage: [row["seconds"][stage] for row in rows] for stage in stages}
-    series["scipy expm_multiply"] = [row["scipy"] if row["scipy"] is not None else float("nan") for row in rows]
+    # The plot: one order (the first asked for) against size.
+    plotted = [row for row in rows if row["order"] == args.order[0]]
+    sizes = [row["n_vertices"] for row in plotted]
+    series = {stage: [row["seconds"][stage] for row in plotted] for stage in stages}
+    series["scipy expm_multiply"] = [row["scipy"] if row["scipy"] is not None else float("nan") for row in plotted]
     png = args.out / "bench_scale.png"
-    plot_series(sizes, series, png, ylabel="time (s)", title="flowline job by stage, J grad(z + xy), t = 0.1 r_M, n = 30",
+    plot_series(sizes, series, png, ylabel="time (s)",
+                title=f"flowline job by stage, J grad(z + xy), t = 0.1 r_M, n = 30 ({args.order[0]} order)",
                 figsize=(6.5, 4.5))
-    header = ["|V|"] + stages + ["whole job from arrays", "scipy expm_multiply", "scipy / whole job",
+    header = ["|V|", "order", "renumbering (not in the job)"] + stages + ["whole job from arrays", "scipy expm_multiply", "scipy / whole job",
                                  "scipy / new field", "products (first, again)", "basis", "peak RSS, whole job (GB)", "peak RSS, all stages (GB)"]
     lines = [
         f"{date.today()}, torch {torch.__version__}, {args.threads or torch.get_num_threads()} threads, {platform.machine()}, "
@@ -187,7 +205,8 @@ def main(argv=None):
         s = row["seconds"]
         whole = sum(s[stage] for stage in STAGES)
         scipy_time = row["scipy"]
-        cells = [str(row["n_vertices"])] + [f"{s[stage]:.3f}" for stage in stages] + [f"{whole:.3f}"]
+        renumbering = f"{row['renumbering']:.3f}" if row["renumbering"] is not None else "—"
+        cells = [str(row["n_vertices"]), row["order"], renumbering] + [f"{s[stage]:.3f}" for stage in stages] + [f"{whole:.3f}"]
         cells += [f"{scipy_time:.2f}" if scipy_time else "—",
                   f"{scipy_time / whole:.1f}×" if scipy_time else "—",
                   f"{scipy_time / s[LATER[0]]:.1f}×" if scipy_time else "—",
@@ -195,7 +214,7 @@ def main(argv=None):
                   f"m ≤ {row['m_max']}, {row['steps']} step(s)",
                   f"{row['peak_gb']['escape check']:.2f}", f"{max(row['peak_gb'].values()):.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Basis size chosen: " + "; ".join(f"{row['n_vertices']}: {row['m_max_reason']}" for row in rows)]
+    lines += ["", "Basis size chosen: " + "; ".join(f"{row['n_vertices']} ({row['order']}): {row['m_max_reason']}" for row in rows)]
     table = "\n".join(lines)
     (args.out / "bench_scale.md").write_text(table + "\n")
     print(table)

@@ -26,8 +26,10 @@ def test_bench_trace_smallest_run():
 
 def test_bench_scale_smallest_run(tmp_path):
     rows = load("bench_scale").main(["--sizes", "642", "--repeats", "1", "--scipy-max", "642", "--no-render",
-                                     "--out", str(tmp_path)])
-    assert rows[0]["n_vertices"] == 642 and rows[0]["scipy"] > 0
+                                     "--order", "subdivision", "spatial", "--out", str(tmp_path)])
+    assert [(row["n_vertices"], row["order"]) for row in rows] == [(642, "subdivision"), (642, "spatial")]
+    assert rows[0]["scipy"] > 0 and rows[0]["renumbering"] is None and rows[1]["renumbering"] > 0
     assert set(rows[0]["seconds"]) >= {"validate", "exponential", "escape check", "saving"}
-    assert "| 642 |" in (tmp_path / "bench_scale.md").read_text()
+    table = (tmp_path / "bench_scale.md").read_text()
+    assert "| 642 | subdivision |" in table and "| 642 | spatial |" in table
     assert (tmp_path / "bench_scale.png").stat().st_size > 0

@@ -7,6 +7,7 @@ from . import fields, meshes, operators
 from .expm import expm_multiply
 from .flow import FlowlineEscapeWarning, Flowlines, flowlines
 from .mesh import TriMesh
+from .ordering import SpatialOrder, spatially_ordered
 from .tracer import StopReason, Tracer, TraceResult, trace
 from .operators import CovariantDerivative, covariant_derivative
 from .validation import MeshError, MeshWarning
@@ -29,6 +30,7 @@ __all__ = [
     "Flowlines",
     "MeshError",
     "MeshWarning",
+    "SpatialOrder",
     "StopReason",
     "TraceResult",
     "Tracer",
@@ -40,6 +42,7 @@ __all__ = [
     "meshes",
     "nn",
     "operators",
+    "spatially_ordered",
     "trace",
     "viz",
 ]

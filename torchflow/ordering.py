@@ -1,0 +1,129 @@
+r"""A mesh renumbered so that neighbours lie close in memory: vertices along a Z-order curve.
+
+Validation, the one-ring pattern, D_v and its products read, for every face or vertex,
+the rows of its neighbours. Where the numbering scatters neighbours across the arrays
+and the arrays outgrow the cache, each of those reads is a cache miss. The hierarchical
+order of :func:`torchflow.meshes.icosphere` (each level's midpoints after every vertex of
+the levels before), and subdivided or remeshed models in general, are numbered that way;
+scans and marching-cubes meshes mostly are not. Measured at |V| = 2621442 (2 threads,
+float64): a product of D_v with the (|V|, 3) coordinates takes 57 ms in the icosphere's
+order, 24 ms in spatial order and 157 ms in a random one; below a few hundred thousand
+vertices the blocks fit in the cache and the order hardly matters. torchflow never
+renumbers a mesh behind the caller's back: :func:`spatially_ordered` is asked for, once,
+and says how to map values back.
+
+Vertices are sorted by the Morton code of their position (21 bits per axis in the
+bounding cube: a 63-bit key), faces by their smallest new vertex index; each face keeps
+its corners' cyclic order, so orientation and normals are unchanged. Ties keep the
+original order (a stable sort), so the result is deterministic.
+"""
+from dataclasses import dataclass
+
+import torch
+
+from .mesh import TriMesh
+from .validation import MeshError
+
+_BITS = 21
+
+
+@dataclass
+class SpatialOrder:
+    """A mesh renumbered in spatial order, and the maps between the two numberings.
+
+    Attributes
+    ----------
+    mesh : TriMesh
+        The renumbered mesh: ``mesh.vertices == original.vertices[vertex_order]`` and
+        face i is original face ``face_order[i]``, its corners relabelled.
+    vertex_order : (|V|,) long
+        New → original: new vertex i is original vertex ``vertex_order[i]``.
+    vertex_rank : (|V|,) long
+        Original → new, the inverse permutation: a per-vertex array ``x_new`` computed on
+        ``mesh`` (e.g. ``flowlines(...).points``, shape (n, |V|, 3)) is
+        ``x_new[..., vertex_rank, :]`` on the original vertices.
+    face_order : (|F|,) long
+        New → original for faces: a face field ``v`` of the original mesh is
+        ``v[face_order]`` on the renumbered one.
+    """
+
+    mesh: TriMesh
+    vertex_order: torch.Tensor
+    vertex_rank: torch.Tensor
+    face_order: torch.Tensor
+
+
+def morton_codes(points, bits=_BITS):
+    """(n,) int64 Z-order codes of ``points`` (n, 3), quantised to ``bits`` ≤ 21 bits per axis.
+
+    The bounding box is scaled uniformly into the cube [0, 2^bits − 1]³ (a flat or
+    degenerate box gives equal codes where the points coincide); bit 3b + c of a code is
+    bit b of coordinate c.
+    """
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (n, 3), got {tuple(points.shape)}")
+    if not 1 <= bits <= _BITS:
+        raise ValueError(f"bits must be between 1 and {_BITS}, got {bits}")
+    points = points.detach().to(torch.float64)
+    if points.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long, device=points.device)
+    low = points.min(0).values
+    extent = float((points.max(0).values - low).max())
+    scale = (2**bits - 1) / extent if extent > 0 else 0.0
+    cells = ((points - low) * scale).long()
+    codes = torch.zeros(points.shape[0], dtype=torch.long, device=points.device)
+    for axis in range(3):
+        codes |= _spread_bits(cells[:, axis]) << axis
+    return codes
+
+
+def _spread_bits(x):
+    """Bits 0 … 20 of x moved to bits 0, 3, 6, … 60 (a 64-bit 'part by two')."""
+    x = x & 0x1FFFFF
+    x = (x | x << 32) & 0x1F00000000FFFF
+    x = (x | x << 16) & 0x1F0000FF0000FF
+    x = (x | x << 8) & 0x100F00F00F00F00F
+    x = (x | x << 4) & 0x10C30C30C30C30C3
+    return (x | x << 2) & 0x1249249249249249
+
+
+def spatially_ordered(mesh, *, validate=True):
+    """``mesh`` renumbered in spatial order (see the module docstring).
+
+    Parameters
+    ----------
+    mesh : TriMesh
+        Any mesh; to renumber arrays before paying for their validation, pass
+        ``TriMesh(V, F, validate=False)`` and keep ``validate=True`` here.
+    validate : bool, default True
+        Validate the renumbered mesh (:class:`TriMesh`'s checks, which also build the
+        edge table and face geometry the mesh keeps, faster in the new order).
+
+    Returns
+    -------
+    SpatialOrder
+        The renumbered mesh and the vertex and face maps.
+
+    Examples
+    --------
+    >>> ordered = spatially_ordered(TriMesh(V, F, validate=False))
+    >>> lines = flowlines(ordered.mesh, v[ordered.face_order], t)
+    >>> points = lines.points[:, ordered.vertex_rank]     # (n, |V|, 3), original numbering
+    """
+    if not isinstance(mesh, TriMesh):
+        raise TypeError(f"mesh must be a TriMesh, got {type(mesh).__name__}")
+    vertices, faces = mesh.vertices, mesh.faces
+    n = vertices.shape[0]
+    if faces.numel() and not (0 <= int(faces.min()) and int(faces.max()) < n):
+        raise MeshError(f"face indices must lie in [0, {n}), got {int(faces.min())} … {int(faces.max())}")
+    vertex_order = torch.sort(morton_codes(vertices), stable=True).indices
+    vertex_rank = torch.empty_like(vertex_order)
+    vertex_rank[vertex_order] = torch.arange(n, device=vertices.device)
+    relabelled = vertex_rank[faces]
+    first_corner = relabelled.min(1).values
+    if n < 2**31:
+        # 32-bit keys: half the bytes to sort.
+        first_corner = first_corner.to(torch.int32)
+    face_order = torch.sort(first_corner, stable=True).indices
+    renumbered = TriMesh(vertices[vertex_order], relabelled[face_order], validate=validate)
+    return SpatialOrder(renumbered, vertex_order, vertex_rank, face_order)
