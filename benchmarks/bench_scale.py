@@ -164,18 +164,22 @@ def main(argv=None):
     args.out.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()[0]
     rows = []
-    for size, order in [(size, order) for size in args.sizes for order in args.order]:
-        runs = []
+    for size in args.sizes:
+        runs = {order: [] for order in args.order}
+        # The orders take turns, repeat by repeat: on a host whose speed drifts, their
+        # medians then come from the same minutes.
         for repeat in range(args.repeats):
-            command = [sys.executable, __file__, "--child", str(size), "--scipy-max", str(args.scipy_max), "--order", order]
-            command += ["--no-render"] * args.no_render + ["--no-save"] * args.no_save + ["--clock", args.clock]
-            command += ["--threads", str(args.threads)] if args.threads else []
-            done = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ))
-            if done.returncode:
-                raise SystemExit(f"|V| = {size} failed:\n{done.stderr}")
-            runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
-            print(f"|V| = {size}, {order} order, run {repeat + 1}/{args.repeats} done", file=sys.stderr)
-        rows.append(_median_rows(runs))
+            for order in args.order:
+                command = [sys.executable, __file__, "--child", str(size), "--scipy-max", str(args.scipy_max),
+                           "--order", order, "--clock", args.clock]
+                command += ["--no-render"] * args.no_render + ["--no-save"] * args.no_save
+                command += ["--threads", str(args.threads)] if args.threads else []
+                done = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ))
+                if done.returncode:
+                    raise SystemExit(f"|V| = {size} ({order} order) failed:\n{done.stderr}")
+                runs[order].append(json.loads(done.stdout.strip().splitlines()[-1]))
+                print(f"|V| = {size}, {order} order, run {repeat + 1}/{args.repeats} done", file=sys.stderr)
+        rows += [_median_rows(runs[order]) for order in args.order]
     import torch
 
     from torchflow.viz.plots import plot_series
