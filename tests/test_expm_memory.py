@@ -11,6 +11,7 @@ import torch
 
 from torchflow import covariant_derivative, fields, meshes
 from torchflow.expm import expm_multiply
+from torchflow.expm import memory, workspace
 from torchflow.expm.memory import AUTO_FRACTION, MIN_BLOCKS, available_memory, basis_size
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -70,10 +71,29 @@ def test_basis_size_rules():
     assert size == MIN_BLOCKS and "room for" in reason  # 8 blocks fit, floored at MIN_BLOCKS
     assert basis_size(50, 1000, 2, torch.float64, "cpu", 1e12) == (50, "m_max = 50")
     size, _ = basis_size(1000, 10**6, 3, torch.float64, "cpu", "auto")
-    assert (size + 1) * 3 * 10**6 * 8 <= max(AUTO_FRACTION * available_memory("cpu"), (MIN_BLOCKS + 1) * 24e6)
+    usable = available_memory("cpu") + workspace.largest_pooled_bytes(torch.float64, "cpu")
+    assert (size + 1) * 3 * 10**6 * 8 <= max(AUTO_FRACTION * usable, (MIN_BLOCKS + 1) * 24e6)
     for bad in (0, -5, "lots", True):
         with pytest.raises(ValueError, match="max_memory"):
             basis_size(10, 100, 1, torch.float64, "cpu", bad)
+
+
+def test_the_automatic_budget_counts_the_pooled_basis_as_available(monkeypatch):
+    # The previous call's basis, held in the pool for the next call, is not in MemAvailable:
+    # a repeated call must get the same basis size as the first, not a smaller one.
+    n, k = 10**5, 3
+    block = n * k * 8
+    monkeypatch.setattr(memory, "available_memory", lambda device: int(20.5 * block / AUTO_FRACTION))
+    monkeypatch.setattr(workspace, "_POOL", {})
+    first, _ = basis_size(1000, n, k, torch.float64, "cpu", "auto")
+    assert first == 19  # room for 20 blocks
+    basis = workspace.take((first + 1) * n * k, torch.float64, "cpu")
+    workspace.give(basis)
+    assert workspace.largest_pooled_bytes(torch.float64, "cpu") == (first + 1) * block
+    assert workspace.largest_pooled_bytes(torch.float32, "cpu") == 0
+    # What the system reports falls by the pooled buffer; the budget does not.
+    monkeypatch.setattr(memory, "available_memory", lambda device: int(20.5 * block / AUTO_FRACTION) - 20 * block)
+    assert basis_size(1000, n, k, torch.float64, "cpu", "auto")[0] == first
 
 
 @pytest.mark.parametrize("method", ["krylov", "taylor", "dense"])

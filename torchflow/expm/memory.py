@@ -16,6 +16,8 @@ import os
 
 import torch
 
+from . import workspace
+
 #: Fraction of the available memory the basis may take under ``max_memory="auto"``: at
 #: 2621442 vertices on 24 GB, 0.11 keeps the job's peak under 8 GB (0.125 gave 8.09 GB and a
 #: 13% faster exponential; benchmarks/RESULTS.md, bench_scale).
@@ -63,14 +65,17 @@ def basis_size(m_max: int, n: int, k: int, dtype, device, max_memory="auto"):
         Of the basis.
     max_memory : int, float, "auto" or None
         Byte budget for the m + 1 blocks; ``"auto"``: :data:`AUTO_FRACTION` of
-        :func:`available_memory`; None: unlimited. A budget never goes below
-        :data:`MIN_BLOCKS` blocks.
+        :func:`available_memory` plus the largest buffer pooled for reuse
+        (:func:`.workspace.largest_pooled_bytes`: the previous call's basis, which this call
+        takes over, is no less available for being held); None: unlimited. A budget never
+        goes below :data:`MIN_BLOCKS` blocks.
     """
     size, reason = min(m_max, n), f"m_max = {m_max}" if m_max <= n else f"n = {n} (the whole space)"
     if max_memory is None:
         return size, reason
     if max_memory == "auto":
-        budget, source = AUTO_FRACTION * available_memory(device), f"{AUTO_FRACTION:g} of the available memory"
+        usable = available_memory(device) + workspace.largest_pooled_bytes(dtype, device)
+        budget, source = AUTO_FRACTION * usable, f"{AUTO_FRACTION:g} of the available memory"
     elif isinstance(max_memory, (int, float)) and not isinstance(max_memory, bool) and max_memory > 0:
         budget, source = float(max_memory), "max_memory"
     else:
@@ -144,7 +149,7 @@ def check_solve_memory(n, k, n_times, dtype, device, *, method="krylov", options
     blocks = working_blocks(method, n, k, dtype, device, options)
     basis = blocks * block
     estimate = output + basis
-    available = available_memory(device)
+    available = available_memory(device) + workspace.largest_pooled_bytes(dtype, device)
     budget = min(AVAILABLE_SHARE * available, math.inf if limit is None else limit)
     if estimate > budget:
         hints = ["fewer sample times"]

@@ -50,6 +50,16 @@ def give(buffer):
     del held[CAPACITY:]
 
 
+def largest_pooled_bytes(dtype, device) -> int:
+    """Bytes of the largest pooled buffer of this dtype and device (0 if none).
+
+    Memory a call may count as its own besides what the system reports free: the pool hands
+    that buffer to the next call that fits in it.
+    """
+    held = _POOL.get((dtype, torch.device(device)), [])
+    return max((buffer.numel() * buffer.element_size() for buffer in held), default=0)
+
+
 def for_pattern(crow, col, build):
     """``build()`` for the CSR pattern (crow, col), or what it gave last time for the same pattern."""
     last = _PATTERN.get("last")
