@@ -23,6 +23,8 @@ from .mesh_cache import MeshCache, derived
 from .validation import MeshError, checked_mesh, repair_mesh
 
 _FLOAT_DTYPES = (torch.float32, torch.float64)
+#: Edges per chunk of :attr:`TriMesh.local_edge_lengths`: 1.5 MB temporaries in float64.
+_EDGE_CHUNK = 2**16
 
 
 def _as_vertex_tensor(vertices, dtype, device):
@@ -312,22 +314,22 @@ class TriMesh:
         plain mean on closed manifold meshes): Σ_e c_e |e| / Σ_e c_e over the edges e at the
         vertex, c_e the number of faces of e.
         """
-        lower, upper = self.edges.t().contiguous()
-        weights = self.edge_topology.edge_face_count.to(self.dtype)
-        # A coordinate at a time into three (|E|,) buffers: no (|E|, 2, 3) gather of the ends,
-        # whose fresh pages cost more than the arithmetic.
-        squares, head, tail = torch.empty((3, len(weights)), dtype=self.dtype, device=self.device)
-        squares.zero_()
-        for coordinate in self.vertices.detach().t().contiguous():
-            torch.index_select(coordinate, 0, upper, out=head)
-            head.sub_(torch.index_select(coordinate, 0, lower, out=tail))
-            squares.addcmul_(head, head)
-        weighted = squares.sqrt_().mul_(weights)
+        edges = self.edges
+        face_counts = self.edge_topology.edge_face_count
+        vertices = self.vertices.detach()
         total = torch.zeros(self.n_vertices, dtype=self.dtype, device=self.device)
         count = torch.zeros_like(total)
-        for ends in (lower, upper):
-            total.index_add_(0, ends, weighted)
-            count.index_add_(0, ends, weights)
+        # By chunks of edges: the temporaries are a few MB, reused from chunk to chunk, where
+        # whole-array ones at millions of vertices are fresh memory (a page fault per 4 KiB)
+        # and add 0.4 GB to the peak of a flow, whose escape check reads this first.
+        for start in range(0, len(edges), _EDGE_CHUNK):
+            lower, upper = edges[start:start + _EDGE_CHUNK].t()
+            weights = face_counts[start:start + _EDGE_CHUNK].to(self.dtype)
+            lengths = torch.linalg.vector_norm(vertices.index_select(0, upper) - vertices.index_select(0, lower), dim=1)
+            weighted = lengths.mul_(weights)
+            for ends in (lower, upper):
+                total.index_add_(0, ends, weighted)
+                count.index_add_(0, ends, weights)
         return total / count.clamp_min(1)
 
     @derived
