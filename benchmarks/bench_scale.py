@@ -163,7 +163,7 @@ def main(argv=None):
         return None
     args.out.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()[0]
-    rows = []
+    rows, every_run = [], []
     for size in args.sizes:
         runs = {order: [] for order in args.order}
         # The orders take turns, repeat by repeat: on a host whose speed drifts, their
@@ -180,6 +180,7 @@ def main(argv=None):
                 runs[order].append(json.loads(done.stdout.strip().splitlines()[-1]))
                 print(f"|V| = {size}, {order} order, run {repeat + 1}/{args.repeats} done", file=sys.stderr)
         rows += [_median_rows(runs[order]) for order in args.order]
+        every_run += [run for order in args.order for run in runs[order]]
     import torch
 
     from torchflow.viz.plots import plot_series
@@ -221,6 +222,8 @@ def main(argv=None):
     lines += ["", "Basis size chosen: " + "; ".join(f"{row['n_vertices']} ({row['order']}): {row['m_max_reason']}" for row in rows)]
     table = "\n".join(lines)
     (args.out / "bench_scale.md").write_text(table + "\n")
+    # Every process's own figures, for the ranges behind the medians.
+    (args.out / "bench_scale_runs.json").write_text(json.dumps(every_run, indent=1) + "\n")
     print(table)
     return rows
 
