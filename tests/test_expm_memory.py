@@ -78,22 +78,33 @@ def test_basis_size_rules():
             basis_size(10, 100, 1, torch.float64, "cpu", bad)
 
 
-def test_the_automatic_budget_counts_the_pooled_basis_as_available(monkeypatch):
+def test_the_automatic_budget_reuses_the_pooled_basis(monkeypatch):
     # The previous call's basis, held in the pool for the next call, is not in MemAvailable:
-    # a repeated call must get the same basis size as the first, not a smaller one.
+    # a repeated call must get the same basis, neither a smaller one (more steps) nor a
+    # slightly larger one allocated beside the pooled one (a second basis in memory).
     n, k = 10**5, 3
     block = n * k * 8
-    monkeypatch.setattr(memory, "available_memory", lambda device: int(20.5 * block / AUTO_FRACTION))
+    reported = int(20.5 * block / AUTO_FRACTION)
+    monkeypatch.setattr(memory, "available_memory", lambda device: reported)
     monkeypatch.setattr(workspace, "_POOL", {})
     first, _ = basis_size(1000, n, k, torch.float64, "cpu", "auto")
     assert first == 19  # room for 20 blocks
-    basis = workspace.take((first + 1) * n * k, torch.float64, "cpu")
-    workspace.give(basis)
+    workspace.give(workspace.take((first + 1) * n * k, torch.float64, "cpu"))
     assert workspace.largest_pooled_bytes(torch.float64, "cpu") == (first + 1) * block
     assert workspace.largest_pooled_bytes(torch.float32, "cpu") == 0
-    # What the system reports falls by the pooled buffer; the budget does not.
-    monkeypatch.setattr(memory, "available_memory", lambda device: int(20.5 * block / AUTO_FRACTION) - 20 * block)
+    # What the system reports falls by the pooled buffer: the same basis.
+    monkeypatch.setattr(memory, "available_memory", lambda device: reported - 20 * block)
     assert basis_size(1000, n, k, torch.float64, "cpu", "auto")[0] == first
+    # Room for a block more than before: still the pooled basis, not fresh memory.
+    monkeypatch.setattr(memory, "available_memory", lambda device: reported - 20 * block + int(block / AUTO_FRACTION))
+    size, reason = basis_size(1000, n, k, torch.float64, "cpu", "auto")
+    assert size == first and "reused" in reason
+    # Far more: a larger basis, for which the solver frees the pooled one first.
+    monkeypatch.setattr(memory, "available_memory", lambda device: 2 * reported)
+    size, reason = basis_size(1000, n, k, torch.float64, "cpu", "auto")
+    assert size + 1 == int(AUTO_FRACTION * (2 * reported + 20 * block) // block) and "included" in reason
+    larger = workspace.take((size + 1) * n * k, torch.float64, "cpu", replace=True)
+    assert workspace.largest_pooled_bytes(torch.float64, "cpu") == 0 and larger.numel() == (size + 1) * n * k
 
 
 @pytest.mark.parametrize("method", ["krylov", "taylor", "dense"])

@@ -359,7 +359,8 @@ def expm_multiply_krylov(
         try:
             for sweep in problem.sweeps:
                 if stepper.arnoldi is None:
-                    buffer = workspace.take((size + 1) * n * k, operator.dtype, operator.device)
+                    # replace: a pooled basis too small for this one is freed first (memory.basis_size counts it).
+                    buffer = workspace.take((size + 1) * n * k, operator.dtype, operator.device, replace=True)
                     stepper.arnoldi = recurrence(operator, size, k, buffer)
                 on_step = None if observer is None else functools.partial(observer.step, sweep.sign)
                 stepper.run(sweep, problem.B, result, estimates, on_step=on_step)

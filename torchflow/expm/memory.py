@@ -22,6 +22,9 @@ from . import workspace
 #: 2621442 vertices on 24 GB, 0.11 keeps the job's peak under 8 GB (0.125 gave 8.09 GB and a
 #: 13% faster exponential; benchmarks/RESULTS.md, bench_scale).
 AUTO_FRACTION = 0.11
+#: A pooled buffer at least this share of the automatic budget is reused as the whole basis
+#: (see :func:`_automatic_budget`).
+_REUSE_SHARE = 0.9
 #: Fewest blocks a memory budget may leave (below that, steps become too short to pay).
 MIN_BLOCKS = 8
 #: Refuse a solve whose estimate exceeds this share of the memory available now: the
@@ -64,23 +67,20 @@ def basis_size(m_max: int, n: int, k: int, dtype, device, max_memory="auto"):
     dtype, device
         Of the basis.
     max_memory : int, float, "auto" or None
-        Byte budget for the m + 1 blocks; ``"auto"``: :data:`AUTO_FRACTION` of
-        :func:`available_memory` plus the largest buffer pooled for reuse
-        (:func:`.workspace.largest_pooled_bytes`: the previous call's basis, which this call
-        takes over, is no less available for being held); None: unlimited. A budget never
-        goes below :data:`MIN_BLOCKS` blocks.
+        Byte budget for the m + 1 blocks; ``"auto"``: :data:`AUTO_FRACTION` of what is
+        available (:func:`_automatic_budget`); None: unlimited. A budget never goes below
+        :data:`MIN_BLOCKS` blocks.
     """
     size, reason = min(m_max, n), f"m_max = {m_max}" if m_max <= n else f"n = {n} (the whole space)"
     if max_memory is None:
         return size, reason
+    block = n * k * torch.empty((), dtype=dtype).element_size()
     if max_memory == "auto":
-        usable = available_memory(device) + workspace.largest_pooled_bytes(dtype, device)
-        budget, source = AUTO_FRACTION * usable, f"{AUTO_FRACTION:g} of the available memory"
+        budget, source = _automatic_budget(dtype, device)
     elif isinstance(max_memory, (int, float)) and not isinstance(max_memory, bool) and max_memory > 0:
         budget, source = float(max_memory), "max_memory"
     else:
         raise ValueError(f"max_memory must be a positive number of bytes, 'auto' or None, got {max_memory!r}")
-    block = n * k * torch.empty((), dtype=dtype).element_size()
     fitting = max(MIN_BLOCKS, int(budget // block) - 1)
     if fitting < size:
         return fitting, (
@@ -88,6 +88,26 @@ def basis_size(m_max: int, n: int, k: int, dtype, device, max_memory="auto"):
             f"(m_max {m_max} would need {_gigabytes((min(m_max, n) + 1) * block)})"
         )
     return size, reason
+
+
+def _automatic_budget(dtype, device):
+    """Bytes the basis may take under ``max_memory="auto"``, and where they come from (words).
+
+    :data:`AUTO_FRACTION` of :func:`available_memory` plus the largest buffer pooled for
+    reuse (:func:`.workspace.largest_pooled_bytes`): the previous call's basis, held in the
+    pool, is not in what the system reports free, yet the Krylov solver either takes it
+    over or, when it is too small, frees it before allocating a larger one
+    (``workspace.take(replace=True)``). A pooled buffer within :data:`_REUSE_SHARE` of the
+    budget is the budget: a new basis a few blocks larger would be fresh memory, a page
+    fault per page again (at 2.6M vertices a second or more on the machines measured).
+    """
+    available = available_memory(device)
+    pooled = workspace.largest_pooled_bytes(dtype, device)
+    budget = AUTO_FRACTION * (available + pooled)
+    share = f"{AUTO_FRACTION:g} of the available memory"
+    if _REUSE_SHARE * budget <= pooled < budget:
+        return pooled, f"the pooled basis of an earlier call, reused ({share} would be {_gigabytes(budget)})"
+    return budget, share + (" (the pooled basis of an earlier call included)" if pooled else "")
 
 
 class SolveMemoryError(MemoryError):
@@ -149,7 +169,10 @@ def check_solve_memory(n, k, n_times, dtype, device, *, method="krylov", options
     blocks = working_blocks(method, n, k, dtype, device, options)
     basis = blocks * block
     estimate = output + basis
-    available = available_memory(device) + workspace.largest_pooled_bytes(dtype, device)
+    available = available_memory(device)
+    if method == "krylov":
+        # Its basis takes over the largest pooled buffer, or frees it first (see _automatic_budget).
+        available += workspace.largest_pooled_bytes(dtype, device)
     budget = min(AVAILABLE_SHARE * available, math.inf if limit is None else limit)
     if estimate > budget:
         hints = ["fewer sample times"]
