@@ -64,6 +64,12 @@ def test_bad_input_is_named():
     broken = TriMesh(mesh.vertices, mesh.faces.clone().index_fill_(0, torch.tensor([0]), 99), validate=False)
     with pytest.raises(MeshError, match="face indices"):
         spatially_ordered(broken)
+    nan = mesh.vertices.clone()
+    nan[3, 1] = float("nan")
+    with pytest.raises(MeshError, match=r"non-finite vertex positions .* at 1 of 42 vertices, first \[3\]"):
+        spatially_ordered(TriMesh(nan, mesh.faces, validate=False))
+    with pytest.raises(ValueError, match="finite"):
+        morton_codes(nan)
     with pytest.raises(ValueError, match="shape"):
         morton_codes(torch.zeros(3, 2))
     with pytest.raises(ValueError, match="bits"):

@@ -67,6 +67,8 @@ def morton_codes(points, bits=_BITS):
     points = points.detach().to(torch.float64)
     if points.shape[0] == 0:
         return torch.zeros(0, dtype=torch.long, device=points.device)
+    if not bool(torch.isfinite(points).all()):
+        raise ValueError(f"points must be finite: NaN or inf in {int((~torch.isfinite(points).all(1)).sum())} rows")
     low = points.min(0).values
     extent = float((points.max(0).values - low).max())
     scale = (2**bits - 1) / extent if extent > 0 else 0.0
@@ -114,6 +116,11 @@ def spatially_ordered(mesh, *, validate=True):
         raise TypeError(f"mesh must be a TriMesh, got {type(mesh).__name__}")
     vertices, faces = mesh.vertices, mesh.faces
     n = vertices.shape[0]
+    finite = torch.isfinite(vertices).all(1)
+    if not bool(finite.all()):
+        bad = torch.nonzero(~finite).flatten()
+        raise MeshError(f"non-finite vertex positions (NaN or inf) at {bad.numel()} of {n} vertices, first "
+                        f"{bad[:5].tolist()}: a spatial order needs finite ones")
     if faces.numel() and not (0 <= int(faces.min()) and int(faces.max()) < n):
         raise MeshError(f"face indices must lie in [0, {n}), got {int(faces.min())} … {int(faces.max())}")
     vertex_order = torch.sort(morton_codes(vertices), stable=True).indices
