@@ -158,16 +158,19 @@ def _one_ring_pattern(mesh):
     index_dtype = torch.int32 if nnz < 2**31 else torch.long
     row_start = crow[:-1]
     edge_id = torch.arange(topo.n_edges, device=device)
-    # Edges are sorted by (lower, upper): row `lower`'s upper neighbours come in column order.
-    upper_slot = (gather_rows(row_start + n_lower + has_diagonal, lower) + edge_id
-                  - gather_rows(torch.cumsum(n_upper, 0) - n_upper, lower))
-    # A stable sort by `upper` orders the edges by (upper, lower): row `upper`'s lower neighbours.
-    # (On 32-bit keys where they fit: half the bytes to move, about twice as fast on the CPU.)
+    # Edges are sorted by (lower, upper): row `lower`'s upper neighbours come in column order,
+    # edge e at row_start + n_lower + has_diagonal + (e − the row's first edge). The per-row
+    # offsets are summed on the |V| rows, then gathered once over the |E| edges.
+    first_upper_edge = torch.cumsum(n_upper, 0) - n_upper
+    upper_slot = gather_rows(row_start + n_lower + has_diagonal - first_upper_edge, lower).add_(edge_id)
+    # A stable sort by `upper` orders the edges by (upper, lower): row `upper`'s lower neighbours,
+    # the i-th of them (in that order) at row_start + i. (On 32-bit keys where they fit: half the
+    # bytes to move, about twice as fast on the CPU.)
     upper_index = upper.to(index_dtype)
-    by_upper = torch.sort(upper_index, stable=True).indices
-    upper_sorted = gather_rows(upper, by_upper)
-    rank = edge_id - gather_rows(torch.cumsum(n_lower, 0) - n_lower, upper_sorted)
-    lower_slot = torch.empty_like(edge_id).index_copy_(0, by_upper, gather_rows(row_start, upper_sorted) + rank)
+    upper_sorted, by_upper = torch.sort(upper_index, stable=True)
+    first_lower_edge = torch.cumsum(n_lower, 0) - n_lower
+    lower_slot_sorted = gather_rows(row_start - first_lower_edge, upper_sorted).add_(edge_id)
+    lower_slot = torch.empty_like(edge_id).index_copy_(0, by_upper, lower_slot_sorted)
     diagonal_slot = row_start + n_lower
 
     col = torch.empty(nnz, dtype=index_dtype, device=device)
@@ -183,8 +186,7 @@ def _one_ring_pattern(mesh):
     faces_per_edge = int(topo.edge_face_count.max()) if topo.n_edges else 1
     forward = topo.halfedge_forward.reshape(-1)
     terms = torch.full((faces_per_edge, nnz), zero, dtype=term_dtype, device=device)
-    # Row k: the k-th face's term of every edge, written to the edge's upper then lower slot.
-    edge_slots = torch.cat([upper_slot, lower_slot])
+    # Row k: the k-th face's term of every edge, written to the edge's upper and lower slots.
     # On a closed surface every edge has two faces, its half-edges the pairs of the table.
     paired = topo.halfedges_by_edge.view(-1, 2) if 2 * topo.n_edges == n_half_edges and faces_per_edge == 2 else None
     for k in range(faces_per_edge):
@@ -200,10 +202,12 @@ def _one_ring_pattern(mesh):
         # tail-row term (at h), the lower slot its head-row term (at 3|F| + h); the other way round
         # where it runs down.
         runs_up = gather_rows(forward, half_edge)
-        term = half_edge.repeat(2).add_(torch.cat([~runs_up, runs_up]).to(term_dtype), alpha=n_half_edges)
-        if k and paired is None:
-            term.masked_fill_((topo.edge_face_count <= k).repeat(2), zero)
-        terms[k].index_copy_(0, edge_slots, term)
+        missing = (topo.edge_face_count <= k) if k and paired is None else None
+        for slot, in_head_row in ((upper_slot, ~runs_up), (lower_slot, runs_up)):
+            term = torch.add(half_edge, in_head_row, alpha=n_half_edges)
+            if missing is not None:
+                term.masked_fill_(missing, zero)
+            terms[k].index_copy_(0, slot, term)
     diagonal = DiagonalSlots(slot=gather_rows(diagonal_slot, referenced), vertex=referenced)
     return crow.to(index_dtype), col, terms, diagonal
 
