@@ -99,10 +99,17 @@ class CovariantDerivative:
         half_edge_terms = _half_edge_terms(weights, directional)
         off_diagonal = half_edge_terms.index_select(0, self.terms[0])
         for face_terms in self.terms[1:]:
-            off_diagonal = off_diagonal + half_edge_terms.index_select(0, face_terms)
+            # In place: a gather's backward does not read its output.
+            off_diagonal.add_(half_edge_terms.index_select(0, face_terms))
         row_sums = torch.segment_reduce(off_diagonal, "sum", offsets=self.crow_indices)
         rows = self.diagonal_slots
-        values = off_diagonal.index_add(0, rows.slot, gather_rows(row_sums, rows.vertex), alpha=-1)
+        sums_at_diagonal = gather_rows(row_sums, rows.vertex)
+        if off_diagonal.requires_grad:
+            # segment_reduce's backward reads its input: the diagonal goes into a copy.
+            values = off_diagonal.index_add(0, rows.slot, sums_at_diagonal, alpha=-1)
+        else:
+            # No gradient to keep: in place, one (nnz,) buffer fewer (147 MB at 2.6M vertices).
+            values = off_diagonal.index_add_(0, rows.slot, sums_at_diagonal, alpha=-1)
         n = self.mesh.n_vertices
         return csr_tensor(self.crow_indices, self.col_indices, values, (n, n))
 
