@@ -126,10 +126,20 @@ def _half_edge_terms(weights, directional):
     terms = directional.new_empty(2 * n_half_edges + 1)
     in_tail_row = terms[:n_half_edges].view_as(directional)
     in_head_row = terms[n_half_edges:-1].view_as(directional)
-    in_tail_row[:, :2] = weights[:, :2] * directional[:, 1:]
-    in_tail_row[:, 2] = weights[:, 2] * directional[:, 0]
-    in_head_row[:, :2] = weights[:, 1:] * directional[:, :2]
-    in_head_row[:, 2] = weights[:, 0] * directional[:, 2]
+    tracked = torch.is_grad_enabled() and (weights.requires_grad or directional.requires_grad)
+
+    def product_into(out, a, b):
+        # Straight into the strided slice where no gradient is kept (no (|F|, 2) temporary);
+        # under autograd a copy into the slice, which autograd records.
+        if tracked:
+            out.copy_(a * b)
+        else:
+            torch.mul(a, b, out=out)
+
+    product_into(in_tail_row[:, :2], weights[:, :2], directional[:, 1:])
+    product_into(in_tail_row[:, 2], weights[:, 2], directional[:, 0])
+    product_into(in_head_row[:, :2], weights[:, 1:], directional[:, :2])
+    product_into(in_head_row[:, 2], weights[:, 0], directional[:, 2])
     terms[-1] = 0
     return terms
 
