@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ._gather import gather_rows
 from .mesh import TriMesh
 from .validation import MeshError
 
@@ -65,28 +66,32 @@ def morton_codes(points, bits=_BITS):
     if not 1 <= bits <= _BITS:
         raise ValueError(f"bits must be between 1 and {_BITS}, got {bits}")
     points = points.detach().to(torch.float64)
-    if points.shape[0] == 0:
-        return torch.zeros(0, dtype=torch.long, device=points.device)
     if not bool(torch.isfinite(points).all()):
         raise ValueError(f"points must be finite: NaN or inf in {int((~torch.isfinite(points).all(1)).sum())} rows")
+    return _codes(points, bits)
+
+
+def _codes(points, bits):
+    """:func:`morton_codes` of finite float64 points (n, 3)."""
+    if points.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long, device=points.device)
     low = points.min(0).values
     extent = float((points.max(0).values - low).max())
     scale = (2**bits - 1) / extent if extent > 0 else 0.0
-    cells = ((points - low) * scale).long()
     codes = torch.zeros(points.shape[0], dtype=torch.long, device=points.device)
     for axis in range(3):
-        codes |= _spread_bits(cells[:, axis]) << axis
+        cells = (points[:, axis] - low[axis]).mul_(scale).long()
+        codes.bitwise_or_(_spread_bits_(cells).bitwise_left_shift_(axis))
     return codes
 
 
-def _spread_bits(x):
-    """Bits 0 … 20 of x moved to bits 0, 3, 6, … 60 (a 64-bit 'part by two')."""
-    x = x & 0x1FFFFF
-    x = (x | x << 32) & 0x1F00000000FFFF
-    x = (x | x << 16) & 0x1F0000FF0000FF
-    x = (x | x << 8) & 0x100F00F00F00F00F
-    x = (x | x << 4) & 0x10C30C30C30C30C3
-    return (x | x << 2) & 0x1249249249249249
+def _spread_bits_(x):
+    """Bits 0 … 20 of the int64 tensor x moved to bits 0, 3, 6, … 60, in place (a 64-bit 'part by two')."""
+    x.bitwise_and_(0x1FFFFF)
+    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+        x.bitwise_or_(x << shift).bitwise_and_(mask)
+    return x
 
 
 def spatially_ordered(mesh, *, validate=True):
@@ -123,14 +128,15 @@ def spatially_ordered(mesh, *, validate=True):
                         f"{bad[:5].tolist()}: a spatial order needs finite ones")
     if faces.numel() and not (0 <= int(faces.min()) and int(faces.max()) < n):
         raise MeshError(f"face indices must lie in [0, {n}), got {int(faces.min())} … {int(faces.max())}")
-    vertex_order = torch.sort(morton_codes(vertices), stable=True).indices
+    vertex_order = torch.sort(_codes(vertices.detach().to(torch.float64), _BITS), stable=True).indices
     vertex_rank = torch.empty_like(vertex_order)
-    vertex_rank[vertex_order] = torch.arange(n, device=vertices.device)
-    relabelled = vertex_rank[faces]
-    first_corner = relabelled.min(1).values
+    vertex_rank.index_copy_(0, vertex_order, torch.arange(n, device=vertices.device))
+    relabelled = gather_rows(vertex_rank, faces)
+    # Column by column: a reduction over the size-3 axis is many times slower on the CPU.
+    first_corner = torch.minimum(torch.minimum(relabelled[:, 0], relabelled[:, 1]), relabelled[:, 2])
     if n < 2**31:
         # 32-bit keys: half the bytes to sort.
         first_corner = first_corner.to(torch.int32)
     face_order = torch.sort(first_corner, stable=True).indices
-    renumbered = TriMesh(vertices[vertex_order], relabelled[face_order], validate=validate)
+    renumbered = TriMesh(vertices.index_select(0, vertex_order), relabelled.index_select(0, face_order), validate=validate)
     return SpatialOrder(renumbered, vertex_order, vertex_rank, face_order)
