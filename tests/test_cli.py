@@ -175,3 +175,20 @@ def test_importing_torchflow_allocates_nothing_before_the_program_can_set_the_al
     faults = int(subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout)
     # 64 MiB on 4 KiB pages is 16384 faults; on huge pages a few hundred.
     assert faults < 4096, faults
+
+
+def test_info_and_flow_say_when_renumbering_pays(tmp_path, capsys, monkeypatch):
+    from torchflow import meshes, ordering
+
+    mesh = meshes.icosphere(4)
+    faces = "\n".join(f"f {a + 1} {b + 1} {c + 1}" for a, b, c in mesh.faces.tolist())
+    vertices = "\n".join(f"v {x!r} {y!r} {z!r}" for x, y, z in mesh.vertices.tolist())
+    path = write_obj(tmp_path / "sphere.obj", vertices + "\n" + faces + "\n")
+    assert main(["info", str(path)]) == 0
+    assert "vertex order: neighbours" in capsys.readouterr().out
+    monkeypatch.setattr(ordering, "LARGE_MESH", 1000)
+    monkeypatch.setattr(ordering, "SCATTERED_GAP", 100)  # the thresholds of a 2.6M mesh, scaled down
+    assert main(["info", str(path)]) == 0
+    assert "scattered: at this size torchflow.spatially_ordered" in capsys.readouterr().out
+    assert main(["flow", str(path), "--field", "grad-z", "--n", "3", "--out", "", "--quiet"]) == 0
+    assert "note: vertex order" in capsys.readouterr().out

@@ -74,3 +74,16 @@ def test_bad_input_is_named():
         morton_codes(torch.zeros(3, 2))
     with pytest.raises(ValueError, match="bits"):
         morton_codes(torch.zeros(3, 3), bits=22)
+
+
+def test_median_index_gap_and_when_renumbering_pays(monkeypatch):
+    from torchflow import ordering
+
+    mesh = meshes.icosphere(5)
+    ordered = spatially_ordered(mesh).mesh
+    assert ordering.median_index_gap(mesh.faces) > 0.3 * mesh.n_vertices
+    assert ordering.median_index_gap(ordered.faces) < 10
+    assert not ordering.renumbering_pays(mesh)  # 10242 vertices: below LARGE_MESH
+    monkeypatch.setattr(ordering, "LARGE_MESH", 1000)
+    monkeypatch.setattr(ordering, "SCATTERED_GAP", 100)  # the thresholds of a 2.6M mesh, scaled down
+    assert ordering.renumbering_pays(mesh) and not ordering.renumbering_pays(ordered)

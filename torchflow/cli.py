@@ -291,6 +291,7 @@ def _flow_and_render(mesh, args, mesh_label):
     lines = [
         f"mesh: {mesh_label}: {mesh.n_vertices} vertices, {mesh.n_faces} faces, r_M = {mesh.characteristic_length:.4g}",
         *(f"note: {note}" for note in mesh.load_notes),
+        *([f"note: {_order_line(mesh)}"] if _renumbering_pays(mesh) else []),
         f"field: {args.field}, normalized to unit mean norm ({clock['field']:.2f} s"
         + (f"; eigenpairs cached in {args.cache_dir}" if args.field == "lb" and args.cache_dir else
            "; --cache-dir DIR keeps its eigenpairs for the next run" if args.field == "lb" else "") + ")",
@@ -360,7 +361,26 @@ def _info(args):
     for note in mesh.load_notes:
         print(f"note: {note}")
     print(report)
+    print(_order_line(mesh))
     return 0
+
+
+def _renumbering_pays(mesh):
+    from .ordering import renumbering_pays
+
+    return renumbering_pays(mesh)
+
+
+def _order_line(mesh):
+    """The vertex order in plain words, with the advice to renumber where that pays."""
+    from .ordering import SCATTERED_GAP, median_index_gap, renumbering_pays
+
+    gap = median_index_gap(mesh.faces)
+    line = f"vertex order: neighbours {gap} indices apart (median over the edges)"
+    if renumbering_pays(mesh):
+        return line + (" — scattered: at this size torchflow.spatially_ordered(mesh) renumbers it for faster "
+                       "products (2.4x at 2.6M vertices)")
+    return line + (" — local" if gap <= SCATTERED_GAP else " — scattered, but the mesh is small enough for it not to matter")
 
 
 def _number(kind, low=None, high=None, *, finite=False, nonzero=False, what=None):

@@ -26,6 +26,11 @@ from .mesh import TriMesh
 from .validation import MeshError
 
 _BITS = 21
+#: From this many vertices on, a scattered numbering costs the products dearly: the (|V|, 3)
+#: blocks outgrow the caches (at 163842 vertices the order made no difference, at 2621442 2.4×).
+LARGE_MESH = 2**19
+#: A median index gap along the edges above this (rows of three float64 96 KiB apart) is scattered.
+SCATTERED_GAP = 4096
 
 
 @dataclass
@@ -92,6 +97,27 @@ def _spread_bits_(x):
                         (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
         x.bitwise_or_(x << shift).bitwise_and_(mask)
     return x
+
+
+def median_index_gap(faces):
+    """Median of |i − j| over the three edges (i, j) of every face (int): how far apart neighbours are numbered.
+
+    About a third of |V| for :func:`torchflow.meshes.icosphere`'s hierarchical order, a few
+    after :func:`spatially_ordered`.
+    """
+    if faces.numel() == 0:
+        return 0
+    gaps = torch.cat([(faces[:, a] - faces[:, (a + 1) % 3]).abs_() for a in range(3)])
+    return int(gaps.median())
+
+
+def renumbering_pays(mesh):
+    """Whether :func:`spatially_ordered` is likely to speed up work on ``mesh`` (bool).
+
+    True for a mesh of at least :data:`LARGE_MESH` vertices whose :func:`median_index_gap`
+    exceeds :data:`SCATTERED_GAP`.
+    """
+    return mesh.n_vertices >= LARGE_MESH and median_index_gap(mesh.faces) > SCATTERED_GAP
 
 
 def spatially_ordered(mesh, *, validate=True):
