@@ -244,6 +244,7 @@ def _writing(option, path):
 def _flow_and_render(mesh, args, mesh_label):
     from . import fields
     from .flow import flowlines
+    from .ordering import renumbering_pays
     from .time_grid import default_sample_count
 
     if args.out:
@@ -291,7 +292,7 @@ def _flow_and_render(mesh, args, mesh_label):
     lines = [
         f"mesh: {mesh_label}: {mesh.n_vertices} vertices, {mesh.n_faces} faces, r_M = {mesh.characteristic_length:.4g}",
         *(f"note: {note}" for note in mesh.load_notes),
-        *([f"note: {_order_line(mesh)}"] if _renumbering_pays(mesh) else []),
+        *([f"note: {_order_line(mesh)}"] if renumbering_pays(mesh) else []),
         f"field: {args.field}, normalized to unit mean norm ({clock['field']:.2f} s"
         + (f"; eigenpairs cached in {args.cache_dir}" if args.field == "lb" and args.cache_dir else
            "; --cache-dir DIR keeps its eigenpairs for the next run" if args.field == "lb" else "") + ")",
@@ -365,19 +366,13 @@ def _info(args):
     return 0
 
 
-def _renumbering_pays(mesh):
-    from .ordering import renumbering_pays
-
-    return renumbering_pays(mesh)
-
-
 def _order_line(mesh):
     """The vertex order in plain words, with the advice to renumber where that pays."""
     from .ordering import SCATTERED_GAP, median_index_gap, renumbering_pays
 
     gap = median_index_gap(mesh.faces)
     line = f"vertex order: neighbours {gap} indices apart (median over the edges)"
-    if renumbering_pays(mesh):
+    if renumbering_pays(mesh, gap):
         return line + (" — scattered: at this size torchflow.spatially_ordered(mesh) renumbers it for faster "
                        "products (2.4x at 2.6M vertices)")
     return line + (" — local" if gap <= SCATTERED_GAP else " — scattered, but the mesh is small enough for it not to matter")

@@ -111,13 +111,15 @@ def median_index_gap(faces):
     return int(gaps.median())
 
 
-def renumbering_pays(mesh):
+def renumbering_pays(mesh, gap=None):
     """Whether :func:`spatially_ordered` is likely to speed up work on ``mesh`` (bool).
 
     True for a mesh of at least :data:`LARGE_MESH` vertices whose :func:`median_index_gap`
-    exceeds :data:`SCATTERED_GAP`.
+    (``gap``, when the caller has it already) exceeds :data:`SCATTERED_GAP`.
     """
-    return mesh.n_vertices >= LARGE_MESH and median_index_gap(mesh.faces) > SCATTERED_GAP
+    if mesh.n_vertices < LARGE_MESH:
+        return False
+    return (median_index_gap(mesh.faces) if gap is None else gap) > SCATTERED_GAP
 
 
 def spatially_ordered(mesh, *, validate=True):
