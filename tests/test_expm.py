@@ -188,6 +188,19 @@ def test_accuracy_against_scipy_expm(case, method_name, dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
+@pytest.mark.parametrize("method_name", ["krylov-incomplete", "krylov-full"])
+@pytest.mark.parametrize("case", ["random_sparse", "nonnormal_hump", "rotation", "single_column"])
+def test_long_block_dot_products_and_norms(monkeypatch, case, method_name, dtype):
+    """Gram–Schmidt by one dot product per row and the norm as √(x·x), the paths of blocks of
+    millions of entries, forced on these small ones: as accurate as the dense reference."""
+    from torchflow.expm import krylov
+
+    monkeypatch.setattr(krylov, "_LONG_DOTS", 1)
+    monkeypatch.setattr(krylov, "_LONG_NORM", 1)
+    _check_accuracy(method_name, case, dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["float64", "float32"])
 @pytest.mark.parametrize("method_name", list(METHOD_SETTINGS))
 @pytest.mark.parametrize("fmt", ["dense", "csr", "coo", "operator"])
 def test_input_formats(fmt, method_name, dtype):

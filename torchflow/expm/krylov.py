@@ -41,8 +41,12 @@ _CLOSE = 1e3
 # and within a shared L3; a segment's pass over its outputs costs about this many blocks.
 _SEGMENTED_BYTES = 16 * 2**20
 _SEGMENT_COST = 2
-# Complex Gram–Schmidt with at most this many basis blocks: a dot product per block.
+# Gram–Schmidt against at most this many basis blocks: a dot product per block (complex
+# blocks always; real ones of at least _LONG_DOTS entries, see dots()).
 _FEW_DOTS = 4
+_LONG_DOTS = 2**18
+# Unweighted float64 blocks of at least this many entries: the norm as √(x·x) (see Arnoldi.norm).
+_LONG_NORM = 2**15
 _EPS64 = torch.finfo(torch.float64).eps
 # orth="auto" with n up to this: full orthogonalisation, basis up to n (exact after n blocks).
 FULL_BELOW = 128
@@ -119,9 +123,19 @@ class Arnoldi:
         return beta
 
     def norm(self, X):
-        """‖X‖_w (0-d float64) for X of shape (n, k)."""
+        """‖X‖_w (0-d float64) for X of shape (n, k).
+
+        Unweighted float64 blocks of ``_LONG_NORM`` entries or more: √ of a BLAS dot product,
+        which runs on all threads where ``vector_norm`` runs on one (7.9M entries: 2.2
+        against 3.9 ms; 0.49M: 0.10 against 0.15 ms). Neither rescales, so both leave the
+        float range alike; float32 keeps ``vector_norm``'s more accurate summation.
+        """
         if self.weights is None:
-            return torch.linalg.vector_norm(real_view(X)).to(torch.float64)
+            real = real_view(X)
+            if real.dtype == torch.float64 and real.numel() >= _LONG_NORM and real.is_contiguous():
+                flat = real.view(-1)
+                return torch.dot(flat, flat).sqrt()
+            return torch.linalg.vector_norm(real).to(torch.float64)
         return torch.linalg.vector_norm(column_norms(X) * self.root_weights)
 
     def _dual(self, w):
@@ -214,11 +228,17 @@ def dots(basis, w):
     As conj(V w̄): conjugating the one vector w, not the j rows (a product with
     ``basis.conj()`` copies the whole conjugated basis first: 84 ms instead of 10 ms for
     64 rows of 65536); up to ``_FEW_DOTS`` rows one ``torch.vdot`` each, which needs no
-    conjugated copy at all (2 rows of 65536: 0.15 ms against 0.34 ms).
+    conjugated copy at all (2 rows of 65536: 0.15 ms against 0.34 ms). Real rows: one
+    matrix-vector product, or up to ``_FEW_DOTS`` rows of ``_LONG_DOTS`` entries or more one
+    ``torch.dot`` each (the short recurrence at millions of entries: 2 rows of 7.9M, 5.4
+    against 7.8 ms; 0.49M, 0.19 against 0.24 ms; shorter rows pay the extra calls).
     """
+    few = len(basis) <= _FEW_DOTS
     if not w.is_complex():
+        if few and basis.shape[1] >= _LONG_DOTS:
+            return torch.stack([torch.dot(row, w) for row in basis])
         return basis @ w
-    if len(basis) <= _FEW_DOTS:
+    if few:
         # The short recurrence's few rows: torch.vdot reads the conjugate in place.
         return torch.stack([torch.vdot(row, w) for row in basis])
     return torch.mv(basis, w.conj().resolve_conj()).conj()

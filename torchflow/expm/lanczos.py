@@ -42,7 +42,6 @@ a GPU), and H is written when it is read. (β_j² = ‖W‖² − α_j² − β_
 pass as α_j would save two passes, but it amplifies the normalisation error by about
 2α_j²/β_j² per block: on the Schrödinger example the basis lost its norms within 10 blocks.)
 """
-import math
 
 import numpy as np
 import torch
@@ -150,7 +149,7 @@ class Lanczos(Arnoldi):
             w = self.V[j + 1]
             for _ in range(2):
                 w.view(n * k).addmv_(basis.T, dots(basis, self._dual(w)), alpha=-1)
-        norm = self._block_norm(j + 1)
+        norm = float(self.norm(self.V[j + 1]))
         self.scale = max(self.scale, abs(alpha), norm)
         self.broken = self.broken or norm <= float(self.breakdown_factor) * self.scale
         if window is None and j + 1 == self.n:
@@ -161,16 +160,6 @@ class Lanczos(Arnoldi):
         self.betas.append(norm)
         flat.mul_(0.0 if self.broken else 1 / norm)
         self.size = j + 1
-
-    def _block_norm(self, j):
-        """‖V_j‖_w as a float. Unweighted float64 blocks: √ of a BLAS dot product (0.04 ms
-        against 0.06 ms for ``vector_norm`` at 65536 complex entries; neither rescales, so
-        both leave the float range alike); float32 keeps ``vector_norm``'s more accurate
-        summation."""
-        flat = self.rows[j]
-        if self.real_weights is not None or flat.dtype != torch.float64:
-            return float(self.norm(self.V[j]))
-        return math.sqrt(float(torch.dot(flat, flat)))
 
     def _eigendecomposition(self):
         """(λ, Q) of T_m as NumPy arrays, m = size, computed once per size.
