@@ -95,8 +95,11 @@ def test_flowlines_refuse_a_grid_too_large_before_allocating_it():
 
 def test_expm_multiply_checks_memory_against_the_device(monkeypatch):
     import torchflow.expm.memory as memory
+    from torchflow.expm import workspace
 
     monkeypatch.setattr(memory, "available_memory", lambda device: 10**5)  # a device with 100 kB free
+    # A basis pooled by an earlier test counts as available too (memory._automatic_budget).
+    monkeypatch.setattr(workspace, "_POOL", {})
     monkeypatch.setattr(memory, "SMALL_SOLVE", 0)
     with pytest.raises(SolveMemoryError, match="more than the 100 kB available on cpu") as raised:
         tf.expm_multiply(EYE, ONES, torch.linspace(0, 1, 2000, dtype=torch.float64))

@@ -160,6 +160,37 @@ def test_covariant_derivative_equals_product_of_operators_off_closed_manifolds(m
     torch.testing.assert_close(dense(covariant_derivative(mesh, v)), product, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("make", [bumpy_sphere, _fin_mesh], ids=["closed", "an edge of three faces"])
+def test_covariant_derivative_built_by_chunks_equals_product_of_operators(monkeypatch, make):
+    """Outside autograd D_v is built in chunks of faces and entries (the path of millions of
+    vertices), here of 7 (the last one short): the same matrix."""
+    from torchflow.operators import derivation
+
+    mesh = make()
+    v = random_tangent_field(mesh, seed=2)
+    monkeypatch.setattr(derivation, "_CHUNK", 7)
+    product = dense(operators.face_to_vertex(mesh)) @ dense(operators.face_dot(v)) @ dense(operators.grad(mesh))
+    torch.testing.assert_close(dense(CovariantDerivative(mesh)(v)), product, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("where", ["first", "last"])
+def test_tangent_check_by_chunks_finds_one_bad_face(monkeypatch, bumpy, where):
+    """The tangency and finiteness checks run in chunks of faces (here 7): one tilted or one
+    NaN face, in the first chunk or the last, is found and named all the same."""
+    from torchflow import field_checks
+
+    monkeypatch.setattr(field_checks, "_CHUNK", 7)
+    face = 0 if where == "first" else bumpy.n_faces - 1
+    tilted = random_tangent_field(bumpy)
+    tilted[face] += 0.3 * bumpy.face_normals[face]
+    with pytest.warns(NonTangentFieldWarning, match=rf"not tangent on 1 of {bumpy.n_faces} faces .*first faces \[{face}\]"):
+        covariant_derivative(bumpy, tilted)
+    broken = random_tangent_field(bumpy)
+    broken[face, 1] = float("nan")
+    with pytest.raises(ValueError, match=rf"NaN or inf on 1 faces, first: \[{face}\]"):
+        covariant_derivative(bumpy, broken)
+
+
 def test_covariant_derivative_matches_scipy_construction(bumpy):
     """Assemble D_v with scipy.sparse from the formula, face by face in numpy."""
     X, F = bumpy.vertices.numpy(), bumpy.faces.numpy()

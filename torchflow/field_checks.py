@@ -11,6 +11,7 @@ from ._gather import dot_rows
 # Relative size of a face's normal component |⟨v_f, N_f⟩| / |v_f| above which a field
 # counts as not tangent: far above rounding, far below any intended normal part.
 _TANGENT_TOLERANCE = {torch.float64: 1e-8, torch.float32: 1e-4}
+_CHUNK = 2**16
 
 
 class NonTangentFieldWarning(UserWarning):
@@ -41,12 +42,27 @@ def _check_finite(v, name):
 
 def tangent_defect(mesh, v):
     """(|F|,): |⟨v_f, N_f⟩| / |v_f| (0 where v_f = 0)."""
-    return _tangent_defect(mesh, v)[0]
+    return _defect(v, mesh.face_normals)[0]
 
 
-def _tangent_defect(mesh, v):
+def _defect(v, normals):
     norms = torch.linalg.vector_norm(v, dim=1)
-    return dot_rows(v, mesh.face_normals).abs_().div_(norms.clamp_min(torch.finfo(v.dtype).tiny)), norms
+    return dot_rows(v, normals).abs_().div_(norms.clamp_min(torch.finfo(v.dtype).tiny)), norms
+
+
+def _all_tangent(normals, v, tolerance, finite):
+    """0-d bool: every face's defect within ``tolerance`` (NaN is not), and with ``finite``
+    every |v_f| finite. By chunks of ``_CHUNK`` faces, whose temporaries (a few MB) are reused
+    from chunk to chunk, where whole-array ones are fresh memory at millions of faces (a page
+    fault per 4 KiB, see :mod:`torchflow._pages`); one host sync, by the caller."""
+    verdict = torch.ones((), dtype=torch.bool, device=v.device)
+    for start in range(0, v.shape[0], _CHUNK):
+        defect, norms = _defect(v[start:start + _CHUNK], normals[start:start + _CHUNK])
+        within = defect <= tolerance
+        if finite:
+            within.logical_and_(torch.isfinite(norms))
+        verdict.logical_and_(within.all())
+    return verdict
 
 
 def check_tangent(mesh, v, *, strict=False, name="v", finite=False):
@@ -57,16 +73,12 @@ def check_tangent(mesh, v, *, strict=False, name="v", finite=False):
     non-tangent faces.
     """
     v = v.detach()
-    defect, norms = _tangent_defect(mesh, v)
     tolerance = _TANGENT_TOLERANCE[v.dtype]
-    # NaN defects (from NaN or inf in v) are not within the tolerance either.
-    within = defect <= tolerance
-    if finite:
-        within.logical_and_(torch.isfinite(norms))
-    if bool(within.all()):
+    if bool(_all_tangent(mesh.face_normals, v, tolerance, finite)):
         return 0
     if finite:
         _check_finite(v, name)
+    defect, _ = _defect(v, mesh.face_normals)
     off = defect > tolerance
     n_off = int(off.sum())
     if n_off:

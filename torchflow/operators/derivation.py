@@ -34,6 +34,9 @@ from ..sparse import csr_tensor
 from .averaging import face_to_vertex_weights
 from .gradient import hat_gradients
 
+# Faces, or stored entries, per chunk of a D_v built outside autograd (see _half_edge_terms).
+_CHUNK = 2**16
+
 class CovariantDerivative:
     """Builds D_v = I_FV [v]•ᵀ grad for many fields on one mesh.
 
@@ -95,12 +98,10 @@ class CovariantDerivative:
             gradients, weights = self._cached_geometry
         else:
             gradients, weights = self._geometry(self.mesh.vertices)
-        directional = torch.einsum("fbc,fc->fb", gradients, v)
-        half_edge_terms = _half_edge_terms(weights, directional)
+        half_edge_terms = _half_edge_terms(weights, gradients, v)
         off_diagonal = half_edge_terms.index_select(0, self.terms[0])
         for face_terms in self.terms[1:]:
-            # In place: a gather's backward does not read its output.
-            off_diagonal.add_(half_edge_terms.index_select(0, face_terms))
+            _add_gathered(off_diagonal, half_edge_terms, face_terms)
         row_sums = torch.segment_reduce(off_diagonal, "sum", offsets=self.crow_indices)
         rows = self.diagonal_slots
         sums_at_diagonal = gather_rows(row_sums, rows.vertex)
@@ -114,19 +115,22 @@ class CovariantDerivative:
         return csr_tensor(self.crow_indices, self.col_indices, values, (n, n))
 
 
-def _half_edge_terms(weights, directional):
+def _half_edge_terms(weights, gradients, v):
     """(6|F| + 1,): every half-edge's entry in its tail's row, then in its head's row, then a zero.
 
     Half-edge a of face f runs from corner a to corner a + 1; its entry in the tail's row is
-    w_a ⟨v, ∇φ_{a+1}⟩, in the head's row w_{a+1} ⟨v, ∇φ_a⟩ (``weights`` w and ``directional``
-    ⟨v, ∇φ⟩ are (|F|, 3)). Written by column slices into one buffer: a gather of the next
-    corners' columns, or products concatenated afterwards, cost 1.5–3× as much on the CPU.
+    w_a ⟨v, ∇φ_{a+1}⟩, in the head's row w_{a+1} ⟨v, ∇φ_a⟩ (``weights`` w (|F|, 3), the hat
+    ``gradients`` ∇φ (|F|, 3, 3), ``v`` (|F|, 3)). Written by column slices into one buffer: a
+    gather of the next corners' columns, or products concatenated afterwards, cost 1.5–3× as
+    much on the CPU. Outside autograd by chunks of ``_CHUNK`` faces, whose ⟨v, ∇φ⟩ (a few MB)
+    is reused from chunk to chunk, where one for all faces is fresh memory at millions of
+    vertices (126 MB at 2.6M: a page fault per 4 KiB, see :mod:`torchflow._pages`).
     """
-    n_half_edges = directional.numel()
-    terms = directional.new_empty(2 * n_half_edges + 1)
-    in_tail_row = terms[:n_half_edges].view_as(directional)
-    in_head_row = terms[n_half_edges:-1].view_as(directional)
-    tracked = torch.is_grad_enabled() and (weights.requires_grad or directional.requires_grad)
+    n_faces = v.shape[0]
+    terms = v.new_empty(6 * n_faces + 1)
+    in_tail_row = terms[: 3 * n_faces].view(n_faces, 3)
+    in_head_row = terms[3 * n_faces : -1].view(n_faces, 3)
+    tracked = torch.is_grad_enabled() and (weights.requires_grad or gradients.requires_grad or v.requires_grad)
 
     def product_into(out, a, b):
         # Straight into the strided slice where no gradient is kept (no (|F|, 2) temporary);
@@ -136,12 +140,33 @@ def _half_edge_terms(weights, directional):
         else:
             torch.mul(a, b, out=out)
 
-    product_into(in_tail_row[:, :2], weights[:, :2], directional[:, 1:])
-    product_into(in_tail_row[:, 2], weights[:, 2], directional[:, 0])
-    product_into(in_head_row[:, :2], weights[:, 1:], directional[:, :2])
-    product_into(in_head_row[:, 2], weights[:, 0], directional[:, 2])
+    step = n_faces if tracked else _CHUNK
+    for start in range(0, n_faces, step):
+        rows = slice(start, start + step)
+        w, tail, head = weights[rows], in_tail_row[rows], in_head_row[rows]
+        directional = torch.einsum("fbc,fc->fb", gradients[rows], v[rows])
+        product_into(tail[:, :2], w[:, :2], directional[:, 1:])
+        product_into(tail[:, 2], w[:, 2], directional[:, 0])
+        product_into(head[:, :2], w[:, 1:], directional[:, :2])
+        product_into(head[:, 2], w[:, 0], directional[:, 2])
     terms[-1] = 0
     return terms
+
+
+def _add_gathered(out, source, index):
+    """``out += source[index]`` in place (a gather's backward does not read its output).
+
+    Outside autograd by chunks of ``_CHUNK`` entries: one gathered chunk at a time (a few MB,
+    reused), not a temporary of all of them (147 MB of fresh memory at 2.6M vertices).
+    """
+    if out.requires_grad:
+        out.add_(source.index_select(0, index))
+        return
+    chunk = torch.empty(min(_CHUNK, index.numel()), dtype=source.dtype, device=source.device)
+    for start in range(0, index.numel(), _CHUNK):
+        part = index[start : start + _CHUNK]
+        gathered = torch.index_select(source, 0, part, out=chunk[: part.numel()])
+        out[start : start + part.numel()].add_(gathered)
 
 
 def _one_ring_pattern(mesh):
