@@ -288,10 +288,14 @@ def test_rocker_arm_and_camelhead_genus():
     assert (report.euler_characteristic, report.n_boundary_loops, report.n_boundary_edges, report.genus) == (1, 1, 56, 0)
 
 
-def test_fold_overs_are_every_folded_neighbour_pair_once():
+@pytest.mark.parametrize("chunk", [None, 7], ids=["one chunk", "chunks of 7 edges"])
+def test_fold_overs_are_every_folded_neighbour_pair_once(monkeypatch, chunk):
     """The fold-over pairs of a crumpled sphere against pairs found edge by edge in plain Python."""
-    from torchflow import meshes, topology
+    from torchflow import meshes, topology, validation
     from torchflow.validation import _fold_overs
+
+    if chunk:
+        monkeypatch.setattr(validation, "_CHUNK", chunk)
 
     sphere = meshes.icosphere(2)
     generator = torch.Generator().manual_seed(4)

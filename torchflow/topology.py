@@ -486,10 +486,15 @@ def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology
     torch.logical_not(ends[:, :2], out=begins[:, 1:])
     vertex = faces.reshape(-1)
     valence = torch.bincount(vertex, minlength=n_vertices)
-    # Each vertex's lowest corner, or its lowest corner that begins an open fan where it has one
-    # (those are few: a second reduction over them alone).
-    corner = torch.arange(n_corners, out=_pages.empty((n_corners,), dtype=torch.long, device=faces.device))
-    start = torch.full((n_vertices,), n_corners, device=faces.device).scatter_reduce_(0, vertex, corner, reduce="amin")
+    # Each vertex's walk starts at any of its corners (a vertex of one closed fan has them all on
+    # its orbit), or at its lowest corner that begins an open fan where it has one (those are
+    # few: a reduction over them alone). Any corner: the faces' corners a = 0, 1, 2 written in
+    # turn, no reduction over all 3|F| (a scatter-min took twice as long at millions of faces).
+    start = torch.full((n_vertices,), n_corners, device=faces.device)
+    corner = torch.arange(faces.shape[0], device=faces.device).mul_(3)
+    for column in faces.unbind(1):
+        start.index_copy_(0, column, corner)
+        corner.add_(1)
     del corner
     opening = begins.view(-1).nonzero().flatten()
     start_open = torch.full_like(start, n_corners).scatter_reduce_(0, vertex.index_select(0, opening), opening, reduce="amin")

@@ -47,6 +47,9 @@ __all__ = [
 ZERO_AREA_FACTOR = 1e-12
 """A face is zero-area when its area is <= ZERO_AREA_FACTOR * bbox_diag**2."""
 
+# Edges per chunk of the fold-over check (see _fold_overs).
+_CHUNK = 2**16
+
 _LISTED = 5
 _REPAIR_HINT = "call TriMesh.repair(drop_degenerate=True) or torchflow.validation.repair_mesh"
 
@@ -193,13 +196,40 @@ def _fold_overs(normals: torch.Tensor, two_face_halfedges, fold_cos: float) -> T
 
     Across each edge with exactly two faces (``topology._two_face_halfedges``: the edges, their
     lower and upper half-edges), each pair once, lower face first, in face order (of the pair's
-    lower half-edge): one cosine per edge, not one per half-edge.
+    lower half-edge): one cosine per edge, not one per half-edge. By chunks of ``_CHUNK`` edges
+    into work buffers of a few MB, reused from chunk to chunk (at millions of faces whole-array
+    ones are fresh memory, a page fault per 4 KiB); a bool per edge marks the folds, whose
+    cosines are then computed again, on the few.
     """
     _, lower, upper = two_face_halfedges
-    # Two work buffers, for the faces and for the cosines and gathered normals, on huge pages
-    # where they pay: a fresh buffer per array costs its page faults again at every call.
-    face, other = _pages.empty((2, lower.numel()), dtype=lower.dtype, device=lower.device)
-    cosines, own, theirs = _pages.empty((3, lower.numel()), dtype=normals.dtype, device=normals.device)
+    n_pairs = lower.numel()
+    folded = torch.empty(n_pairs, dtype=torch.bool, device=lower.device)
+    size = min(_CHUNK, n_pairs)
+    work = (torch.empty((2, size), dtype=lower.dtype, device=lower.device),
+            torch.empty((3, size), dtype=normals.dtype, device=normals.device))
+    for start in range(0, n_pairs, _CHUNK):
+        rows = slice(start, start + _CHUNK)
+        _, _, cosines = _pair_cosines(normals, lower[rows], upper[rows], work)
+        # Zero-area faces have NaN normals, and NaN < fold_cos is false: they never count as
+        # folds (they are reported as degenerate instead).
+        torch.lt(cosines, fold_cos, out=folded[rows])
+    folds = folded.nonzero().flatten()
+    folds = folds.index_select(0, lower.index_select(0, folds).argsort())
+    face, other, cosines = _pair_cosines(normals, lower.index_select(0, folds), upper.index_select(0, folds))
+    return torch.stack([face, other], dim=1), cosines
+
+
+def _pair_cosines(normals, lower, upper, work=None):
+    """The faces of half-edges ``lower`` and ``upper`` (P,) each and their normals' cosines (P,).
+
+    ``work``: buffers (2, ≥ P) of the index dtype and (3, ≥ P) of the normals' for the results
+    and the gathered columns; new ones by default.
+    """
+    count = lower.numel()
+    if work is None:
+        work = (lower.new_empty((2, count)), normals.new_empty((3, count)))
+    face, other = work[0][:, :count]
+    cosines, own, theirs = work[1][:, :count]
     # Half-edge ids are non-negative: truncation is the floor, and cheaper.
     torch.div(lower, 3, rounding_mode="trunc", out=face)
     torch.div(upper, 3, rounding_mode="trunc", out=other)
@@ -208,11 +238,7 @@ def _fold_overs(normals: torch.Tensor, two_face_halfedges, fold_cos: float) -> T
     torch.mul(torch.index_select(first, 0, face, out=own), torch.index_select(first, 0, other, out=theirs), out=cosines)
     for column in rest:
         cosines.addcmul_(torch.index_select(column, 0, face, out=own), torch.index_select(column, 0, other, out=theirs))
-    # Zero-area faces have NaN normals, and NaN < fold_cos is false: they never count as
-    # folds (they are reported as degenerate instead).
-    folds = (cosines < fold_cos).nonzero().flatten()
-    folds = folds.index_select(0, lower.index_select(0, folds).argsort())
-    return torch.stack([face.index_select(0, folds), other.index_select(0, folds)], dim=1), cosines.index_select(0, folds)
+    return face, other, cosines
 
 
 def _edge_faces(topo: topology.EdgeTopology, edge_ids: torch.Tensor) -> List[List[int]]:
