@@ -279,10 +279,13 @@ class TriMesh:
     @derived
     def vertex_areas(self):
         """(|V|,): barycentric vertex areas A_V(i) = (1/3) Σ_{f ∋ i} A_F(f) (0 if unreferenced)."""
-        third = (self.face_areas / 3.0).unsqueeze(1).expand(-1, 3)
-        return torch.zeros(self.n_vertices, dtype=self.dtype, device=self.device).index_add(
-            0, self.faces.reshape(-1), third.reshape(-1)
-        )
+        third = self.face_areas / 3.0
+        areas = torch.zeros(self.n_vertices, dtype=self.dtype, device=self.device)
+        # A corner column at a time: no (|F|, 3) copy of the thirds (at 2.6M vertices 119
+        # against 277 ms). Out of place, so that it stays differentiable in the positions.
+        for column in self.faces.unbind(1):
+            areas = areas.index_add(0, column, third)
+        return areas
 
     @derived
     def total_area(self):
