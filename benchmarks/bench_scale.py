@@ -23,6 +23,7 @@ order, as most scans do; the renumbering's own time is reported beside the job, 
     THP_MEM_ALLOC_ENABLE=1 python benchmarks/bench_scale.py            # torch's huge-page allocation, as the CLI
 """
 import argparse
+import functools
 import json
 import os
 import platform
@@ -94,7 +95,7 @@ def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall", o
     build = stage("pattern", lambda: CovariantDerivative.of(mesh))
     D = stage("D_v", lambda: build(v))
     points, info = stage("exponential", lambda: expm_multiply(D, mesh.vertices, times, return_info=True))
-    stage("escape check", lambda: escaped_flowlines(mesh, v, points, times))
+    stage("escape check", functools.partial(escaped_flowlines, mesh, v, points, times))
     del points
     other = field_of(mesh, z - 0.5 * x * y + 0.3 * y)
     again, lines = [], None
