@@ -11,6 +11,7 @@ from ._gather import dot_rows
 # Relative size of a face's normal component |⟨v_f, N_f⟩| / |v_f| above which a field
 # counts as not tangent: far above rounding, far below any intended normal part.
 _TANGENT_TOLERANCE = {torch.float64: 1e-8, torch.float32: 1e-4}
+# Faces per chunk of the tangency check (see _all_tangent).
 _CHUNK = 2**16
 
 

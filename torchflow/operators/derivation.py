@@ -37,6 +37,7 @@ from .gradient import hat_gradients
 # Faces, or stored entries, per chunk of a D_v built outside autograd (see _half_edge_terms).
 _CHUNK = 2**16
 
+
 class CovariantDerivative:
     """Builds D_v = I_FV [v]•ᵀ grad for many fields on one mesh.
 
