@@ -10,6 +10,9 @@ first ``expm_multiply`` on this mesh), escape check; their sum is the whole job 
 Then a new field on the known mesh (``flowlines`` again, median of 3 calls), rendering (a PNG
 of a subsample of the flowlines) and saving (``Flowlines.save`` to .npz). scipy's
 ``expm_multiply`` on the same D_v and grid runs alongside up to ``--scipy-max`` vertices.
+Before each process the parent fills 512 MiB of fresh memory and then the same memory
+again (``host_probe``): on a host whose speed drifts, those two figures, in the table's
+last line and beside each process in ``bench_scale_runs.json``, say which spell a row is from.
 
 ``--order``: the icosphere in its own hierarchical numbering (``subdivision``: each level's
 midpoints after all older vertices, neighbours far apart in memory) and/or renumbered by
@@ -131,6 +134,30 @@ def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall", o
     }))
 
 
+#: Bytes the host probe fills (see :func:`host_probe`).
+PROBE_BYTES = 512 * 2**20
+
+
+def host_probe():
+    """Seconds to fill ``PROBE_BYTES`` of fresh memory, then the same memory again: the host's state.
+
+    Run in the parent before each child process. On the VMs these tables come from, the
+    cost of fresh memory (a page fault per page, which the host serves) drifts by a factor of
+    several within an hour and moves every stage with it; the reused fill is the memory
+    bandwidth. The two figures go beside each process's timings, so that rows from
+    different spells can be told apart.
+    """
+    import torch
+
+    start = time.perf_counter()
+    block = torch.empty(PROBE_BYTES // 8, dtype=torch.float64)
+    block.fill_(1.0)
+    fresh = time.perf_counter() - start
+    start = time.perf_counter()
+    block.fill_(2.0)
+    return {"fresh_fill": fresh, "reused_fill": time.perf_counter() - start}
+
+
 def _median_rows(runs):
     first = runs[0]
     row = {key: first[key] for key in ("n_vertices", "order", "products", "steps", "m_max", "m_max_reason", "products_again")}
@@ -175,10 +202,11 @@ def main(argv=None):
                            "--order", order, "--clock", args.clock]
                 command += ["--no-render"] * args.no_render + ["--no-save"] * args.no_save
                 command += ["--threads", str(args.threads)] if args.threads else []
+                probe = host_probe()
                 done = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ))
                 if done.returncode:
                     raise SystemExit(f"|V| = {size} ({order} order) failed:\n{done.stderr}")
-                runs[order].append(json.loads(done.stdout.strip().splitlines()[-1]))
+                runs[order].append(dict(json.loads(done.stdout.strip().splitlines()[-1]), host_probe=probe))
                 print(f"|V| = {size}, {order} order, run {repeat + 1}/{args.repeats} done", file=sys.stderr)
         rows += [_median_rows(runs[order]) for order in args.order]
         every_run += [run for order in args.order for run in runs[order]]
@@ -221,6 +249,10 @@ def main(argv=None):
                   f"{row['peak_gb']['escape check']:.2f}", f"{max(row['peak_gb'].values()):.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Basis size chosen: " + "; ".join(f"{row['n_vertices']} ({row['order']}): {row['m_max_reason']}" for row in rows)]
+    fresh = [run["host_probe"]["fresh_fill"] for run in every_run]
+    reused = [run["host_probe"]["reused_fill"] for run in every_run]
+    lines += ["", f"Host probe before each process ({PROBE_BYTES >> 20} MiB filled by torch): fresh memory "
+                  f"{min(fresh):.3f}–{max(fresh):.3f} s, the same memory again {min(reused):.3f}–{max(reused):.3f} s"]
     table = "\n".join(lines)
     (args.out / "bench_scale.md").write_text(table + "\n")
     # Every process's own figures, for the ranges behind the medians.

@@ -1,4 +1,6 @@
 """The benchmarks' smallest runs: they must keep working (their numbers live in benchmarks/RESULTS.md)."""
+import json
+
 from helpers import load_script
 
 
@@ -32,4 +34,7 @@ def test_bench_scale_smallest_run(tmp_path):
     assert set(rows[0]["seconds"]) >= {"validate", "exponential", "escape check", "saving"}
     table = (tmp_path / "bench_scale.md").read_text()
     assert "| 642 | subdivision |" in table and "| 642 | spatial |" in table
+    assert "Host probe before each process" in table
+    runs = json.loads((tmp_path / "bench_scale_runs.json").read_text())
+    assert len(runs) == 2 and all(run["host_probe"]["fresh_fill"] > 0 < run["host_probe"]["reused_fill"] for run in runs)
     assert (tmp_path / "bench_scale.png").stat().st_size > 0
