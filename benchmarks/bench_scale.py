@@ -10,7 +10,7 @@ first ``expm_multiply`` on this mesh), escape check; their sum is the whole job 
 Then a new field on the known mesh (``flowlines`` again, median of 3 calls), rendering (a PNG
 of a subsample of the flowlines) and saving (``Flowlines.save`` to .npz). scipy's
 ``expm_multiply`` on the same D_v and grid runs alongside up to ``--scipy-max`` vertices.
-Before each process the parent fills 512 MiB of fresh memory and then the same memory
+Before each process a probe process fills 512 MiB of fresh memory and then the same memory
 again (``host_probe``): on a host whose speed drifts, those two figures, in the table's
 last line and beside each process in ``bench_scale_runs.json``, say which spell a row is from.
 
@@ -141,7 +141,9 @@ PROBE_BYTES = 512 * 2**20
 def host_probe():
     """Seconds to fill ``PROBE_BYTES`` of fresh memory, then the same memory again: the host's state.
 
-    Run in the parent before each child process. On the VMs these tables come from, the
+    Run in a process of its own before each child (``--probe``): in the parent, its torch and
+    its 512 MiB would raise the children's peak RSS, which a child inherits from the process
+    that starts it. On the VMs these tables come from, the
     cost of fresh memory (a page fault per page, which the host serves) drifts by a factor of
     several within an hour and moves every stage with it; the reused fill is the memory
     bandwidth. The two figures go beside each process's timings, so that rows from
@@ -184,7 +186,11 @@ def main(argv=None):
                         help="time stages by the wall clock, or by the process's CPU time (for loaded machines)")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out")
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.probe:
+        print(json.dumps(host_probe()))
+        return None
     if args.child:
         warnings.simplefilter("ignore")
         run_child(args.child, args.scipy_max, not args.no_render, not args.no_save, args.threads, args.clock, args.order[0])
@@ -202,7 +208,8 @@ def main(argv=None):
                            "--order", order, "--clock", args.clock]
                 command += ["--no-render"] * args.no_render + ["--no-save"] * args.no_save
                 command += ["--threads", str(args.threads)] if args.threads else []
-                probe = host_probe()
+                probe = json.loads(subprocess.run([sys.executable, __file__, "--probe"], capture_output=True,
+                                                  text=True, check=True).stdout)
                 done = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ))
                 if done.returncode:
                     raise SystemExit(f"|V| = {size} ({order} order) failed:\n{done.stderr}")
