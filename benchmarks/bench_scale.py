@@ -10,9 +10,10 @@ first ``expm_multiply`` on this mesh), escape check; their sum is the whole job 
 Then a new field on the known mesh (``flowlines`` again, median of 3 calls), rendering (a PNG
 of a subsample of the flowlines) and saving (``Flowlines.save`` to .npz). scipy's
 ``expm_multiply`` on the same D_v and grid runs alongside up to ``--scipy-max`` vertices.
-Before each process a probe process fills 512 MiB of fresh memory and then the same memory
-again (``host_probe``): on a host whose speed drifts, those two figures, in the table's
-last line and beside each process in ``bench_scale_runs.json``, say which spell a row is from.
+Before each process a probe process fills 512 MiB of fresh memory, then the same memory
+again, and times a 1024² matrix product (``host_probe``): on a host whose speed drifts, those
+figures, in the table's last line and beside each process in ``bench_scale_runs.json``, say
+which spell a row is from.
 
 ``--order``: the icosphere in its own hierarchical numbering (``subdivision``: each level's
 midpoints after all older vertices, neighbours far apart in memory) and/or renumbered by
@@ -139,7 +140,7 @@ PROBE_BYTES = 512 * 2**20
 
 
 def host_probe():
-    """Seconds to fill ``PROBE_BYTES`` of fresh memory, then the same memory again: the host's state.
+    """Seconds to fill ``PROBE_BYTES`` of fresh memory, then the same memory again, and a matrix product: the host's state.
 
     Run in a process of its own before each child (``--probe``): in the parent, its torch and
     its 512 MiB would raise the children's peak RSS, which a child inherits from the process
@@ -157,7 +158,16 @@ def host_probe():
     fresh = time.perf_counter() - start
     start = time.perf_counter()
     block.fill_(2.0)
-    return {"fresh_fill": fresh, "reused_fill": time.perf_counter() - start}
+    reused = time.perf_counter() - start
+    del block
+    # The processors' speed, which drifts too: a 1024² float64 matrix product (2.1 GFLOP).
+    square = torch.rand(1024, 1024, dtype=torch.float64)
+    products = []
+    for _ in range(3):
+        start = time.perf_counter()
+        square @ square
+        products.append(time.perf_counter() - start)
+    return {"fresh_fill": fresh, "reused_fill": reused, "matmul": statistics.median(products)}
 
 
 def _median_rows(runs):
@@ -258,8 +268,10 @@ def main(argv=None):
     lines += ["", "Basis size chosen: " + "; ".join(f"{row['n_vertices']} ({row['order']}): {row['m_max_reason']}" for row in rows)]
     fresh = [run["host_probe"]["fresh_fill"] for run in every_run]
     reused = [run["host_probe"]["reused_fill"] for run in every_run]
+    matmul = [run["host_probe"]["matmul"] for run in every_run]
     lines += ["", f"Host probe before each process ({PROBE_BYTES >> 20} MiB filled by torch): fresh memory "
-                  f"{min(fresh):.3f}–{max(fresh):.3f} s, the same memory again {min(reused):.3f}–{max(reused):.3f} s"]
+                  f"{min(fresh):.3f}–{max(fresh):.3f} s, the same memory again {min(reused):.3f}–{max(reused):.3f} s; "
+                  f"a 1024² float64 matrix product {1e3 * min(matmul):.0f}–{1e3 * max(matmul):.0f} ms"]
     table = "\n".join(lines)
     (args.out / "bench_scale.md").write_text(table + "\n")
     # Every process's own figures, for the ranges behind the medians.

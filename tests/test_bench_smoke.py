@@ -36,5 +36,6 @@ def test_bench_scale_smallest_run(tmp_path):
     assert "| 642 | subdivision |" in table and "| 642 | spatial |" in table
     assert "Host probe before each process" in table
     runs = json.loads((tmp_path / "bench_scale_runs.json").read_text())
-    assert len(runs) == 2 and all(run["host_probe"]["fresh_fill"] > 0 < run["host_probe"]["reused_fill"] for run in runs)
+    assert len(runs) == 2 and all(min(run["host_probe"].values()) > 0 for run in runs)
+    assert set(runs[0]["host_probe"]) == {"fresh_fill", "reused_fill", "matmul"}
     assert (tmp_path / "bench_scale.png").stat().st_size > 0
