@@ -144,10 +144,10 @@ def host_probe():
 
     Run in a process of its own before each child (``--probe``): in the parent, its torch and
     its 512 MiB would raise the children's peak RSS, which a child inherits from the process
-    that starts it. On the VMs these tables come from, the
-    cost of fresh memory (a page fault per page, which the host serves) drifts by a factor of
-    several within an hour and moves every stage with it; the reused fill is the memory
-    bandwidth. The two figures go beside each process's timings, so that rows from
+    that starts it. On the VMs these tables come from, the cost of fresh memory (a page
+    fault per page, which the host serves) drifts by a factor of several within an hour, and
+    the processors' speed drifts too; both move every stage. The reused fill is the memory
+    bandwidth. The three figures go beside each process's timings, so that rows from
     different spells can be told apart.
     """
     import torch
