@@ -459,31 +459,29 @@ def vertex_fan_count(faces, n_vertices: int, *, topology: Optional[EdgeTopology]
 def _rotation_fan_count(faces: torch.Tensor, n_vertices: int, topo: EdgeTopology) -> torch.Tensor:
     """Fans as orbits of the rotation about each vertex; needs manifold, consistently oriented edges.
 
-    Corner 3f + a sits at ``faces[f, a]`` and its outgoing half-edge is 3f + a. The rotation moves a
-    corner across its outgoing half-edge v -> w to the twin w -> v, whose head is the next corner
-    at v; a boundary half-edge has no twin and ends the orbit (an open fan). One walk per vertex,
-    from a corner that begins an open fan where there is one, covers all the vertex's corners
-    exactly when the vertex has one fan; the few vertices where it does not (pinch vertices) are
-    counted on the faces around them by :func:`_corner_graph_fan_count`.
+    Corner 3f + a sits at v = ``faces[f, a]``; its outgoing half-edge is 3f + a and its incoming one
+    3f + (a + 2) % 3. The rotation moves a corner across its incoming half-edge u -> v to the twin
+    v -> u, which is the outgoing half-edge of the next corner at v: the successor of corner 3f + a
+    is the twin of half-edge 3f + (a + 2) % 3, the twins' columns rolled by one (no division by 3).
+    A boundary half-edge has no twin and ends the orbit (an open fan, which begins at a corner
+    whose outgoing half-edge has no twin). One walk per vertex, from a corner that begins an open
+    fan where there is one, covers all the vertex's corners exactly when the vertex has one fan;
+    the few vertices where it does not (pinch vertices) are counted on the faces around them by
+    :func:`_corner_graph_fan_count`.
     """
-    twin = topo.halfedge_twin.reshape(-1)
+    twin = topo.halfedge_twin
     n_corners = twin.numel()
-    has_twin = twin >= 0
     # A sentinel corner `stop`, its own successor, where a walk stays once it is over: the walks
     # move in place, and the arrays are compacted only when half of them have ended (masking
     # them at every step costs more than the steps themselves).
     stop = n_corners
     successor = _pages.empty((n_corners + 1,), dtype=torch.long, device=faces.device)
-    # The corner after the twin in its face: twin + 1, or two back from a face's last corner,
-    # as twin + 1 - 3 * (twin % 3 == 2), computed in place in one buffer.
-    step = torch.remainder(twin, 3, out=successor[:-1]).eq_(2)
-    step.mul_(-3).add_(twin).add_(1).masked_fill_(~has_twin, stop)
+    by_corner = successor[:-1].view(-1, 3)
+    by_corner[:, 0] = twin[:, 2]
+    by_corner[:, 1:] = twin[:, :2]
     successor[-1] = stop
-    # Corner a's incoming half-edge is (a + 2) % 3 of its face: no twin there begins an open fan.
-    ends = has_twin.view(-1, 3)
-    begins = torch.empty_like(ends)
-    torch.logical_not(ends[:, 2], out=begins[:, 0])
-    torch.logical_not(ends[:, :2], out=begins[:, 1:])
+    successor.masked_fill_(successor < 0, stop)
+    begins = twin < 0
     vertex = faces.reshape(-1)
     valence = torch.bincount(vertex, minlength=n_vertices)
     # Each vertex's walk starts at any of its corners (a vertex of one closed fan has them all on
