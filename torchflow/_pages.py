@@ -1,13 +1,17 @@
 """Large CPU buffers on transparent huge pages, where Linux offers them for the asking.
 
-A fresh CPU tensor costs one page fault per 4 KiB page when it is first written: about
-4 µs each on the 2-core machines this was measured on, so 0.1 s for the (30, 163842, 3)
-float64 samples of one flowline call (a fifth of the call) and about 1.5 s for the 1.9 GB
-of samples at 2.6M vertices, every call, because a buffer that large goes back to the
-system when it is freed. Where transparent huge pages are enabled in ``madvise`` mode (the
-default of many distributions), advising a buffer ``MADV_HUGEPAGE`` before its first touch
-turns those into 2 MiB faults, 512 times fewer (the 118 MB buffer: 150 ms → 30 ms to
-allocate and fill).
+A fresh CPU tensor costs one page fault per 4 KiB page when it is first written, every
+time, because a buffer of more than a few MB goes back to the system when it is freed.
+Where transparent huge pages are enabled in ``madvise`` mode (the default of many
+distributions), advising a buffer ``MADV_HUGEPAGE`` before its first touch turns those
+into 2 MiB faults, 512 times fewer. The setup's buffers (validation, the edge table, the
+face gradients) use it: at 2.6M vertices the D_v pattern stage took 1.3–1.6 s against
+2.3–2.4 s on 4 KiB pages. The exponential's basis and samples do not: they are first
+written by the sparse and dense products on all threads, and there huge pages were slower
+(see :mod:`torchflow.expm.workspace`). Which wins depends on the host: on a VM whose
+balloon reports freed memory to the host, a fresh huge page is a host fault too (126 MB
+filled: 122 ms on huge pages against 42 ms on 4 KiB pages after the 2 s reporting delay,
+18 against 32 ms when refilled at once); benchmarks/RESULTS.md, tenth session.
 
 The advice concerns the buffer alone: no process-wide setting changes. Anywhere else
 (other systems, THP ``always`` or ``never``, CUDA, small buffers) :func:`empty` is

@@ -29,7 +29,7 @@ import torch
 from ._files import atomic_path
 from .expm import expm_multiply
 from .expm.memory import check_solve_memory
-from . import _pages, time_grid
+from . import time_grid
 from .operators import CovariantDerivative
 
 
@@ -220,7 +220,7 @@ def flowlines(
     if sample_dtype is not None and out is None:
         if sample_dtype not in (torch.float32, torch.float64):
             raise TypeError(f"sample_dtype must be torch.float32 or torch.float64, got {sample_dtype}")
-        out = _pages.empty((len(sample_times), mesh.n_vertices, 3), dtype=sample_dtype, device=mesh.device)
+        out = torch.empty((len(sample_times), mesh.n_vertices, 3), dtype=sample_dtype, device=mesh.device)
     elif sample_dtype is not None and out.dtype != sample_dtype:
         raise TypeError(f"out has dtype {out.dtype} but sample_dtype is {sample_dtype}; give one of them")
     build = CovariantDerivative.of(mesh) if operator is None else operator

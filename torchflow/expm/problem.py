@@ -18,7 +18,6 @@ from typing import List, Optional
 
 import torch
 
-from .. import _pages
 from .linear_operator import Operator
 
 SUPPORTED_DTYPES = (torch.float32, torch.float64, torch.complex64, torch.complex128)
@@ -62,7 +61,9 @@ class Problem:
         """
         shape = (len(self.times),) + tuple(self.B.shape)
         if self.out is None:
-            result = _pages.empty(shape, dtype=self.B.dtype, device=self.B.device)
+            # 4 KiB pages, as the basis (see workspace): on advised huge pages a call took 2.73
+            # against 2.39 s at 655362 vertices (in one process, alternating).
+            result = torch.empty(shape, dtype=self.B.dtype, device=self.B.device)
         else:
             result = self.out.view(shape)
         for i in self.zero_indices:

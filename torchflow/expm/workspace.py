@@ -2,8 +2,11 @@
 
 On the CPU a fresh tensor of hundreds of MB costs a page fault per page on first touch:
 about 45 ms for the 177 MB basis at |V| = 163842 (3 columns, 44 blocks), a fifth of a
-whole call (new buffers come on huge pages where the system offers them, see
-:mod:`torchflow._pages`, which makes that about a tenth). Repeated calls (new fields in a training loop, benchmarks) and the adjoint
+whole call. New buffers are plain ``torch.empty`` (4 KiB pages), not advised onto huge
+pages as :mod:`torchflow._pages` does for the setup's: a block is first written by the
+sparse product on all threads, and on huge pages the first call took 0.47 s against
+0.39 s at 163842 vertices (fresh processes, four pairs; benchmarks/RESULTS.md, tenth
+session). Repeated calls (new fields in a training loop, benchmarks) and the adjoint
 (which needs a forward basis, a λ basis and an accumulator of the same size at once)
 therefore reuse buffers: a call takes the smallest pooled buffer that is large enough,
 or a new one, and hands it back when done. The pool keeps at most ``CAPACITY`` buffers
@@ -17,8 +20,6 @@ comparing the indices, turns a sort into one gather. :func:`release_workspace` d
 everything kept here (a mesh's own operators are kept on the mesh, ``TriMesh.cache``).
 """
 import torch
-
-from .. import _pages
 
 CAPACITY = 3
 _POOL = {}
@@ -39,7 +40,7 @@ def take(numel, dtype, device, replace=False):
         return held.pop(min(fitting, key=lambda i: held[i].numel()))
     if replace and held:
         held.pop(max(range(len(held)), key=lambda i: held[i].numel()))
-    return _pages.empty(numel, dtype=dtype, device=device)
+    return torch.empty(numel, dtype=dtype, device=device)
 
 
 def give(buffer):
