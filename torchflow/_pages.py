@@ -6,9 +6,9 @@ Where transparent huge pages are enabled in ``madvise`` mode (the default of man
 distributions), advising a buffer ``MADV_HUGEPAGE`` before its first touch turns those
 into 2 MiB faults, 512 times fewer. The setup's buffers (validation, the edge table, the
 face gradients) use it: at 2.6M vertices the D_v pattern stage took 1.3–1.6 s against
-2.3–2.4 s on 4 KiB pages. The exponential's basis and samples do not: they are first
-written by the sparse and dense products on all threads, and there huge pages were slower
-(see :mod:`torchflow.expm.workspace`). Which wins depends on the host: on a VM whose
+2.3–2.4 s on 4 KiB pages (two pairs of fresh processes). The exponential's basis and
+samples do not: they are first written by the sparse and dense products on all threads,
+and there huge pages were slower (see :mod:`torchflow.expm.workspace`). Which wins depends on the host: on a VM whose
 balloon reports freed memory to the host, a fresh huge page is a host fault too (126 MB
 filled: 122 ms on huge pages against 42 ms on 4 KiB pages after the 2 s reporting delay,
 18 against 32 ms when refilled at once); benchmarks/RESULTS.md, tenth session.
