@@ -19,10 +19,16 @@ which spell a row is from.
 midpoints after all older vertices, neighbours far apart in memory) and/or renumbered by
 :func:`torchflow.spatially_ordered` before the job (``spatial``: a mesh that comes in spatial
 order, as most scans do; the renumbering's own time is reported beside the job, not in it).
+``--memory``: glibc's default allocator, which unmaps every freed block above 32 MiB, and/or
+the process set by :func:`torchflow.process_memory.keep_freed_memory` (``kept``: freed memory
+serves the next allocations, as in the ``torchflow`` program). Orders and allocators take
+turns process by process; each process's page faults and system time over the whole job are
+in the table and the JSON.
 
     python benchmarks/bench_scale.py                                   # all sizes, 3 repeats
     python benchmarks/bench_scale.py --sizes 10242 40962 --repeats 1   # quick
     python benchmarks/bench_scale.py --sizes 2621442 --order subdivision spatial --scipy-max 0
+    python benchmarks/bench_scale.py --sizes 2621442 --memory default kept --scipy-max 0 --no-render --no-save
     python benchmarks/bench_scale.py --threads 1 --clock cpu           # on a machine others load too
     THP_MEM_ALLOC_ENABLE=1 python benchmarks/bench_scale.py            # torch's huge-page allocation, as the CLI
 """
@@ -54,13 +60,18 @@ def _peak_gb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
-def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall", order="subdivision"):
+def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall", order="subdivision", memory="default"):
     """One process, one size, one vertex order: every stage's time and the peak RSS after it (a JSON line).
 
     ``clock="cpu"`` times the process's CPU time instead of the wall clock: on a shared,
     overloaded machine (more runnable threads than cores) the wall clock mostly measures the
     waits for a core, the CPU time of a one-thread run the work done.
     """
+    if memory == "kept":
+        from torchflow.process_memory import keep_freed_memory
+
+        if not keep_freed_memory():
+            raise SystemExit("--memory kept needs Linux with glibc")
     import torch
 
     if threads:
@@ -91,6 +102,7 @@ def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall", o
     def field_of(mesh, f):
         return fields.normalize(mesh, fields.rotate(mesh, fields.gradient(mesh, f)))[0]
 
+    usage_before = resource.getrusage(resource.RUSAGE_SELF)
     mesh = stage("validate", lambda: TriMesh(V, F))
     x, y, z = mesh.vertices.unbind(1)
     v = stage("field", lambda: field_of(mesh, z + x * y))
@@ -100,6 +112,7 @@ def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall", o
     D = stage("D_v", lambda: build(v))
     points, info = stage("exponential", lambda: expm_multiply(D, mesh.vertices, times, return_info=True))
     stage("escape check", functools.partial(escaped_flowlines, mesh, v, points, times))
+    usage_after = resource.getrusage(resource.RUSAGE_SELF)
     del points
     other = field_of(mesh, z - 0.5 * x * y + 0.3 * y)
     again, lines = [], None
@@ -129,9 +142,11 @@ def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall", o
         scipy.sparse.linalg.expm_multiply(matrix, mesh.vertices.numpy(), start=0.0, stop=t, num=30, endpoint=True)
         scipy_seconds = now() - start
     print(json.dumps({
-        "n_vertices": n_vertices, "order": order, "renumbering": renumbering, "seconds": seconds, "peak_gb": peak, "scipy": scipy_seconds,
+        "n_vertices": n_vertices, "order": order, "memory": memory, "renumbering": renumbering, "seconds": seconds, "peak_gb": peak, "scipy": scipy_seconds,
         "products": info.matvecs, "steps": info.accepted_steps, "m_max": info.krylov_m_max,
         "m_max_reason": info.krylov_m_max_reason, "products_again": lines.info.matvecs,
+        "page_faults": usage_after.ru_minflt - usage_before.ru_minflt,
+        "system_seconds": usage_after.ru_stime - usage_before.ru_stime,
     }))
 
 
@@ -172,11 +187,13 @@ def host_probe():
 
 def _median_rows(runs):
     first = runs[0]
-    row = {key: first[key] for key in ("n_vertices", "order", "products", "steps", "m_max", "m_max_reason", "products_again")}
+    row = {key: first[key] for key in ("n_vertices", "order", "memory", "products", "steps", "m_max", "m_max_reason", "products_again")}
     renumberings = [run["renumbering"] for run in runs if run["renumbering"] is not None]
     row["renumbering"] = statistics.median(renumberings) if renumberings else None
     for key in ("seconds", "peak_gb"):
         row[key] = {stage: statistics.median(run[key][stage] for run in runs) for stage in first[key]}
+    for key in ("page_faults", "system_seconds"):
+        row[key] = statistics.median(run[key] for run in runs)
     scipy_runs = [run["scipy"] for run in runs if run["scipy"] is not None]
     row["scipy"] = statistics.median(scipy_runs) if scipy_runs else None
     return row
@@ -191,6 +208,8 @@ def main(argv=None):
     parser.add_argument("--no-save", action="store_true")
     parser.add_argument("--order", nargs="+", choices=["subdivision", "spatial"], default=["subdivision"],
                         help="the icosphere's vertex numbering: its own, and/or renumbered in spatial order")
+    parser.add_argument("--memory", nargs="+", choices=["default", "kept"], default=["default"],
+                        help="glibc's default allocator and/or one that keeps freed memory (keep_freed_memory)")
     parser.add_argument("--threads", type=int, help="torch threads in each process (default: torch's)")
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                         help="time stages by the wall clock, or by the process's CPU time (for loaded machines)")
@@ -203,37 +222,39 @@ def main(argv=None):
         return None
     if args.child:
         warnings.simplefilter("ignore")
-        run_child(args.child, args.scipy_max, not args.no_render, not args.no_save, args.threads, args.clock, args.order[0])
+        run_child(args.child, args.scipy_max, not args.no_render, not args.no_save, args.threads, args.clock, args.order[0],
+                  args.memory[0])
         return None
     args.out.mkdir(parents=True, exist_ok=True)
     load_before = os.getloadavg()[0]
     rows, every_run = [], []
     for size in args.sizes:
-        runs = {order: [] for order in args.order}
-        # The orders take turns, repeat by repeat: on a host whose speed drifts, their
+        variants = [(order, memory) for order in args.order for memory in args.memory]
+        runs = {variant: [] for variant in variants}
+        # The variants take turns, repeat by repeat: on a host whose speed drifts, their
         # medians then come from the same minutes.
         for repeat in range(args.repeats):
-            for order in args.order:
+            for order, memory in variants:
                 command = [sys.executable, __file__, "--child", str(size), "--scipy-max", str(args.scipy_max),
-                           "--order", order, "--clock", args.clock]
+                           "--order", order, "--memory", memory, "--clock", args.clock]
                 command += ["--no-render"] * args.no_render + ["--no-save"] * args.no_save
                 command += ["--threads", str(args.threads)] if args.threads else []
                 probe = json.loads(subprocess.run([sys.executable, __file__, "--probe"], capture_output=True,
                                                   text=True, check=True).stdout)
                 done = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ))
                 if done.returncode:
-                    raise SystemExit(f"|V| = {size} ({order} order) failed:\n{done.stderr}")
-                runs[order].append(dict(json.loads(done.stdout.strip().splitlines()[-1]), host_probe=probe))
-                print(f"|V| = {size}, {order} order, run {repeat + 1}/{args.repeats} done", file=sys.stderr)
-        rows += [_median_rows(runs[order]) for order in args.order]
-        every_run += [run for order in args.order for run in runs[order]]
+                    raise SystemExit(f"|V| = {size} ({order} order, {memory} memory) failed:\n{done.stderr}")
+                runs[order, memory].append(dict(json.loads(done.stdout.strip().splitlines()[-1]), host_probe=probe))
+                print(f"|V| = {size}, {order} order, {memory} memory, run {repeat + 1}/{args.repeats} done", file=sys.stderr)
+        rows += [_median_rows(runs[variant]) for variant in variants]
+        every_run += [run for variant in variants for run in runs[variant]]
     import torch
 
     from torchflow.viz.plots import plot_series
 
     stages = STAGES + [s for s in LATER if s in rows[0]["seconds"]]
-    # The plot: one order (the first asked for) against size.
-    plotted = [row for row in rows if row["order"] == args.order[0]]
+    # The plot: one variant (the first asked for) against size.
+    plotted = [row for row in rows if (row["order"], row["memory"]) == (args.order[0], args.memory[0])]
     sizes = [row["n_vertices"] for row in plotted]
     series = {stage: [row["seconds"][stage] for row in plotted] for stage in stages}
     series["scipy expm_multiply"] = [row["scipy"] if row["scipy"] is not None else float("nan") for row in plotted]
@@ -241,8 +262,9 @@ def main(argv=None):
     plot_series(sizes, series, png, ylabel="time (s)",
                 title=f"flowline job by stage, J grad(z + xy), t = 0.1 r_M, n = 30 ({args.order[0]} order)",
                 figsize=(6.5, 4.5))
-    header = ["|V|", "order", "renumbering (not in the job)"] + stages + ["whole job from arrays", "scipy expm_multiply", "scipy / whole job",
-                                 "scipy / new field", "products (first, again)", "basis", "peak RSS, whole job (GB)", "peak RSS, all stages (GB)"]
+    header = ["|V|", "order", "freed memory", "renumbering (not in the job)"] + stages + ["whole job from arrays", "scipy expm_multiply", "scipy / whole job",
+                                 "scipy / new field", "products (first, again)", "basis", "page faults, whole job (M)", "system time, whole job (s)",
+                                 "peak RSS, whole job (GB)", "peak RSS, all stages (GB)"]
     lines = [
         f"{date.today()}, torch {torch.__version__}, {args.threads or torch.get_num_threads()} threads, {platform.machine()}, "
         f"float64, {args.clock} clock, THP_MEM_ALLOC_ENABLE={os.environ.get('THP_MEM_ALLOC_ENABLE', 'unset')}, "
@@ -257,15 +279,18 @@ def main(argv=None):
         whole = sum(s[stage] for stage in STAGES)
         scipy_time = row["scipy"]
         renumbering = f"{row['renumbering']:.3f}" if row["renumbering"] is not None else "—"
-        cells = [str(row["n_vertices"]), row["order"], renumbering] + [f"{s[stage]:.3f}" for stage in stages] + [f"{whole:.3f}"]
+        freed = "kept" if row["memory"] == "kept" else "returned"
+        cells = [str(row["n_vertices"]), row["order"], freed, renumbering] + [f"{s[stage]:.3f}" for stage in stages] + [f"{whole:.3f}"]
         cells += [f"{scipy_time:.2f}" if scipy_time else "—",
                   f"{scipy_time / whole:.1f}×" if scipy_time else "—",
                   f"{scipy_time / s[LATER[0]]:.1f}×" if scipy_time else "—",
                   f"{row['products']}, {row['products_again']}",
                   f"m ≤ {row['m_max']}, {row['steps']} step(s)",
+                  f"{row['page_faults'] / 1e6:.2f}", f"{row['system_seconds']:.2f}",
                   f"{row['peak_gb']['escape check']:.2f}", f"{max(row['peak_gb'].values()):.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Basis size chosen: " + "; ".join(f"{row['n_vertices']} ({row['order']}): {row['m_max_reason']}" for row in rows)]
+    lines += ["", "Basis size chosen: " + "; ".join(f"{row['n_vertices']} ({row['order']}, {row['memory']} memory): {row['m_max_reason']}"
+                                              for row in rows)]
     fresh = [run["host_probe"]["fresh_fill"] for run in every_run]
     reused = [run["host_probe"]["reused_fill"] for run in every_run]
     matmul = [run["host_probe"]["matmul"] for run in every_run]

@@ -1,5 +1,8 @@
 """The benchmarks' smallest runs: they must keep working (their numbers live in benchmarks/RESULTS.md)."""
 import json
+import platform
+
+import pytest
 
 from helpers import load_script
 
@@ -33,9 +36,18 @@ def test_bench_scale_smallest_run(tmp_path):
     assert rows[0]["scipy"] > 0 and rows[0]["renumbering"] is None and rows[1]["renumbering"] > 0
     assert set(rows[0]["seconds"]) >= {"validate", "exponential", "escape check", "saving"}
     table = (tmp_path / "bench_scale.md").read_text()
-    assert "| 642 | subdivision |" in table and "| 642 | spatial |" in table
+    assert "| 642 | subdivision | returned |" in table and "| 642 | spatial | returned |" in table
     assert "Host probe before each process" in table
     runs = json.loads((tmp_path / "bench_scale_runs.json").read_text())
     assert len(runs) == 2 and all(min(run["host_probe"].values()) > 0 for run in runs)
     assert set(runs[0]["host_probe"]) == {"fresh_fill", "reused_fill", "matmul"}
+    assert all(run["page_faults"] > 0 and run["system_seconds"] >= 0 for run in runs)
     assert (tmp_path / "bench_scale.png").stat().st_size > 0
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="keep_freed_memory needs glibc")
+def test_bench_scale_kept_memory_variant(tmp_path):
+    rows = load("bench_scale").main(["--sizes", "642", "--repeats", "1", "--scipy-max", "0", "--no-render", "--no-save",
+                                     "--memory", "default", "kept", "--out", str(tmp_path)])
+    assert [row["memory"] for row in rows] == ["default", "kept"]
+    assert "| 642 | subdivision | kept |" in (tmp_path / "bench_scale.md").read_text()

@@ -140,15 +140,20 @@ def test_the_memory_limit_shrinks_the_basis_instead_of_refusing(tmp_path, capsys
 @pytest.mark.parametrize("given, expected", [(None, "1"), ("0", "0")])
 def test_the_program_turns_on_huge_page_allocation_unless_the_environment_says(monkeypatch, given, expected):
     import torchflow.cli as cli
+    import torchflow.process_memory as process_memory
 
     if given is None:
         monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
     else:
         monkeypatch.setenv("THP_MEM_ALLOC_ENABLE", given)
+    calls = []
+    # The program's own process keeps freed memory; this test's process must not.
+    monkeypatch.setattr(process_memory, "keep_freed_memory", lambda: calls.append(True))
     monkeypatch.setattr(cli, "main", lambda: 0)
     with pytest.raises(SystemExit):
         cli.entry()
     assert os.environ["THP_MEM_ALLOC_ENABLE"] == expected
+    assert calls == [True]
 
 
 def test_importing_torchflow_allocates_nothing_before_the_program_can_set_the_allocator():

@@ -10,10 +10,11 @@ temporary name in their folder and renamed into place, so a failure leaves none 
 
 The ``torchflow`` program (:func:`entry`, not :func:`main`, which tests and scripts may call
 in their own process) turns on PyTorch's transparent-huge-page allocation
-(``THP_MEM_ALLOC_ENABLE=1``) unless the environment sets it: at millions of vertices every
-large temporary of the setup and every sparse product's buffer is a fresh allocation, and
-their 4 KiB page faults cost as much as the work (2621442 vertices: see the README's
-"Large meshes").
+(``THP_MEM_ALLOC_ENABLE=1``) unless the environment sets it, and keeps the memory it frees
+for its next allocations (:func:`torchflow.process_memory.keep_freed_memory`): at millions
+of vertices every large temporary of the setup and every sparse product's buffer is a fresh
+allocation, and their page faults cost as much as the work (2621442 vertices: see the
+README's "Large meshes").
 """
 import argparse
 import contextlib
@@ -456,9 +457,12 @@ def main(argv=None):
 
 
 def entry():
-    """The ``torchflow`` program: :func:`main` with huge-page allocation on (see the module notes)."""
+    """The ``torchflow`` program: :func:`main` with huge-page allocation on and freed memory kept (see the module notes)."""
+    from .process_memory import keep_freed_memory
+
     # Read by torch at its first CPU allocation, which no import before this one makes.
     os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
+    keep_freed_memory()
     sys.exit(main())
 
 
