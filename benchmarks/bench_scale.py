@@ -20,7 +20,7 @@ midpoints after all older vertices, neighbours far apart in memory) and/or renum
 :func:`torchflow.spatially_ordered` before the job (``spatial``: a mesh that comes in spatial
 order, as most scans do; the renumbering's own time is reported beside the job, not in it).
 ``--memory``: glibc's default allocator, which unmaps every freed block above 32 MiB, and/or
-the process set by :func:`torchflow.process_memory.keep_freed_memory` (``kept``: freed memory
+a process set by :func:`torchflow.process_memory.keep_freed_memory` (``kept``: freed memory
 serves the next allocations, as in the ``torchflow`` program). Orders and allocators take
 turns process by process; each process's page faults and system time over the whole job are
 in the table and the JSON.

@@ -10,7 +10,6 @@ from torchflow.process_memory import keep_freed_memory
 
 _PROBE = textwrap.dedent("""
     import resource
-    import sys
 
     import torch
 
