@@ -260,7 +260,7 @@ def main(argv=None):
     series["scipy expm_multiply"] = [row["scipy"] if row["scipy"] is not None else float("nan") for row in plotted]
     png = args.out / "bench_scale.png"
     plot_series(sizes, series, png, ylabel="time (s)",
-                title=f"flowline job by stage, J grad(z + xy), t = 0.1 r_M, n = 30 ({args.order[0]} order)",
+                title=f"flowline job by stage ({args.order[0]} order)\nJ grad(z + xy), t = 0.1 r_M, n = 30",
                 figsize=(6.5, 4.5))
     header = ["|V|", "order", "freed memory", "renumbering (not in the job)"] + stages + ["whole job from arrays", "scipy expm_multiply", "scipy / whole job",
                                  "scipy / new field", "products (first, again)", "basis", "page faults, whole job (M)", "system time, whole job (s)",
