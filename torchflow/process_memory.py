@@ -13,7 +13,8 @@ comes from the heap, so freed ones are reused) and ``M_TRIM_THRESHOLD`` 2³¹ �
 gives back only the free memory above 2 GiB at its top). At 2621442 vertices (icosphere(9),
 bench_scale, three pairs of processes; benchmarks/RESULTS.md, eleventh session) the whole
 job then page-faulted 1.24–1.35 million times against 1.94–1.97 million, and its setup
-stages (validation, field, pattern, D_v) took 5.7 s against 7.6 s (medians). The first
+stages (validation, field, pattern, D_v) took 5.7 s against 7.6 s (medians), and in a faster
+spell of the host the whole job 13.7–16.6 s (median 14.6) against 15.9–17.1 s (16.4). The first
 exponential gained nothing: its Krylov basis and samples, one block of GBs each, are new
 memory either way. With ``THP_MEM_ALLOC_ENABLE=1`` as well (the ``torchflow`` program's
 setting) the whole job took 15.0–15.6 s against 14.0–22.6 s (medians 15.3 and 16.7).
