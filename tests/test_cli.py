@@ -142,8 +142,10 @@ def test_the_program_turns_on_huge_page_allocation_unless_the_environment_says(m
     import torchflow.cli as cli
     import torchflow.process_memory as process_memory
 
+    # Set first, so that monkeypatch restores the variable's absence too: entry() sets it.
+    monkeypatch.setenv("THP_MEM_ALLOC_ENABLE", "0")
     if given is None:
-        monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
+        monkeypatch.delenv("THP_MEM_ALLOC_ENABLE")
     else:
         monkeypatch.setenv("THP_MEM_ALLOC_ENABLE", given)
     calls = []

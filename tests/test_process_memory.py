@@ -1,4 +1,5 @@
 """keep_freed_memory: a freed large tensor's pages serve the next one (checked in a process of its own)."""
+import os
 import platform
 import subprocess
 import sys
@@ -32,7 +33,9 @@ _PROBE = textwrap.dedent("""
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="keep_freed_memory sets glibc's malloc")
 def test_freed_memory_is_reused_after_the_call():
-    done = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, check=True)
+    # On torch's own huge-page allocation (THP_MEM_ALLOC_ENABLE) the blocks bypass this setting.
+    environment = {name: value for name, value in os.environ.items() if name != "THP_MEM_ALLOC_ENABLE"}
+    done = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, check=True, env=environment)
     returned, kept, after = map(int, done.stdout.split())
     assert kept == 1
     # By default every 128 MiB tensor is a new mapping (32768 faults on 4 KiB pages, 64 on huge
