@@ -1,6 +1,7 @@
 """Flowlines against the sphere's exact flows, the thesis's invariances, and real meshes."""
 import math
 import warnings
+import zipfile
 
 import numpy as np
 import pytest
@@ -149,6 +150,22 @@ def test_save_npz(tmp_path, bumpy):
     np.testing.assert_array_equal(loaded["faces"], bumpy.faces.numpy())
     with pytest.raises(ValueError, match="unsupported flowline format"):
         result.save(tmp_path / "lines.txt")
+
+
+def test_save_npz_uncompressed_holds_the_same_arrays_stored(tmp_path, bumpy):
+    result = flowlines(bumpy, random_tangent_field(bumpy), 0.1, 4)
+    packed = result.save(tmp_path / "packed.npz")
+    stored = result.save(tmp_path / "stored.npz", compress=False)
+    with zipfile.ZipFile(packed) as archive:
+        assert {entry.compress_type for entry in archive.infolist()} == {zipfile.ZIP_DEFLATED}
+    with zipfile.ZipFile(stored) as archive:
+        assert {entry.compress_type for entry in archive.infolist()} == {zipfile.ZIP_STORED}
+    with np.load(packed) as a, np.load(stored) as b:
+        assert sorted(a.files) == sorted(b.files) == ["faces", "field", "points", "times", "vertices"]
+        for name in a.files:
+            np.testing.assert_array_equal(a[name], b[name])
+    with pytest.raises(ValueError, match="compress=False applies to .npz"):
+        result.save(tmp_path / "lines.ply", compress=False)
 
 
 @pytest.mark.parametrize(

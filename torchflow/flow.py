@@ -96,17 +96,26 @@ class Flowlines:
         threshold = factor * self.mesh.local_edge_lengths
         return (self.distance_to_surface() > threshold).any(0)
 
-    def save(self, path):
+    def save(self, path, *, compress=True):
         """Write ``.npz`` (points, times, vertices, faces, field), or ``.ply``/``.obj``/``.vtk`` polylines.
+
+        ``compress`` (``.npz`` only): zip-deflate the arrays. Float64 samples shrink to about
+        60 % but take some 15 times longer to write: at 163842 vertices and 30 samples 83 MB in
+        3.6 s against 138 MB in 0.23 s, at 2621442 75–83 s for the compressed file
+        (benchmarks/RESULTS.md, eleventh session).
 
         The file is written under a temporary name in the same folder and renamed into
         place: a failed write leaves no partial file.
         """
         path = Path(path)
         suffix = path.suffix.lower()
+        if suffix not in (".npz", ".ply", ".obj", ".vtk"):
+            raise ValueError(f"unsupported flowline format {suffix!r}: use .npz, .ply, .obj or .vtk")
+        if suffix != ".npz" and not compress:
+            raise ValueError(f"compress=False applies to .npz files only, not {suffix!r}")
         if suffix == ".npz":
             with atomic_path(path) as temporary:
-                np.savez_compressed(
+                (np.savez_compressed if compress else np.savez)(
                     temporary,
                     points=self.points.detach().cpu().numpy(),
                     times=self.times.detach().cpu().numpy(),
@@ -114,12 +123,10 @@ class Flowlines:
                     faces=self.mesh.faces.cpu().numpy(),
                     field=self.field.detach().cpu().numpy(),
                 )
-        elif suffix in (".ply", ".obj", ".vtk"):
+        else:
             from .viz.export import save_polylines
 
             save_polylines(path, self.points)
-        else:
-            raise ValueError(f"unsupported flowline format {suffix!r}: use .npz, .ply, .obj or .vtk")
         return path
 
 
