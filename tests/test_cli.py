@@ -33,6 +33,22 @@ def test_demo_writes_a_picture_and_a_summary(tmp_path, capsys):
     assert np.load(saved)["points"].shape == (30, 162, 3)
 
 
+def test_an_uncompressed_save_and_its_misuse(tmp_path, capsys):
+    import zipfile
+
+    saved = tmp_path / "lines.npz"
+    common = ["demo", "--subdivisions", "1", "--out", "", "--quiet", "--field", "grad-z"]
+    assert main(common + ["--save", str(saved), "--uncompressed"]) == 0
+    with zipfile.ZipFile(saved) as archive:
+        assert {entry.compress_type for entry in archive.infolist()} == {zipfile.ZIP_STORED}
+    assert np.load(saved)["points"].shape == (30, 42, 3)
+    capsys.readouterr()
+    for misuse in ([], ["--save", str(tmp_path / "lines.ply")]):
+        assert main(common + misuse + ["--uncompressed"]) == 2
+        assert "--uncompressed applies to a .npz file" in capsys.readouterr().err
+    assert not (tmp_path / "lines.ply").exists()
+
+
 def test_flow_on_a_mesh_file(tmp_path, capsys):
     mesh = shared_mesh_path("bunny.obj")
     out = tmp_path / "bunny.png"
