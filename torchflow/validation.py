@@ -134,12 +134,17 @@ def _repeated_index_mask(faces: torch.Tensor) -> torch.Tensor:
     return (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
 
 
-def _bbox_diag(corners: torch.Tensor) -> float:
-    """Bounding-box diagonal of the finite ones of the face corners, (3, 3F) by coordinate: of the
-    referenced vertices with finite positions."""
-    # Row by row: aminmax along a dimension is several times slower on the CPU.
-    extent = torch.stack([highest - lowest for lowest, highest in map(torch.aminmax, corners)])
+def _bbox_diag(points: torch.Tensor, corner_index: torch.Tensor, extent: torch.Tensor) -> float:
+    """Bounding-box diagonal of the referenced vertices with finite positions.
+
+    ``extent`` (3,): the corners' extent by coordinate, max − min over every referenced vertex;
+    where it is finite, so is every corner, and it is the answer. Otherwise the corners are
+    gathered again, (3, 3F) from ``points`` (3, V) at ``corner_index`` (3F,), and the vertices
+    with a non-finite coordinate left out (repair and reports see such meshes; the checks refuse
+    them before measuring anything).
+    """
     if not bool(torch.isfinite(extent).all()):
+        corners = points.index_select(1, corner_index)
         counted = torch.isfinite(corners).all(dim=0)
         # Masked in place of a compaction (a copy of the corners): the others are ±inf, never extremes.
         extent = torch.where(counted, corners, -math.inf).amax(1) - torch.where(counted, corners, math.inf).amin(1)
@@ -153,10 +158,13 @@ def _face_vectors(vertices: torch.Tensor, faces: torch.Tensor) -> Tuple[torch.Te
     (x1 − x0) × (x2 − x0), whose norm is twice the face area; and the mesh scale, :func:`_bbox_diag`.
 
     Each on its own buffer from :func:`torchflow._pages.empty` (a mesh keeps the cross product).
-    The corners are gathered once, a coordinate at a time from a (3, V) copy of the positions:
-    at millions of vertices three gathers from separate coordinate arrays take half the time of
-    one of rows of three (fewer cache misses), and the (3, 3F) corners serve the bounding box's
-    row-wise reductions.
+    The corners are gathered a coordinate at a time from a (3, V) copy of the positions (at
+    millions of vertices three gathers from separate coordinate arrays take half the time of
+    one of rows of three: fewer cache misses), into one (3F,) buffer that each coordinate
+    reuses once its edges are written: a third of the fresh memory of all corners at once
+    (at 2.6M vertices 126 MB in place of 377, a page fault per 4 KiB). The cross product is
+    −((x1 − x0) × (x0 − x2)), exactly the mesh's own ``_face_cross`` (negating a factor of
+    a cross product negates it exactly), with no buffer for x2 − x0.
     """
     n_faces = faces.shape[0]
     points = vertices.detach().t().double().contiguous()
@@ -164,17 +172,21 @@ def _face_vectors(vertices: torch.Tensor, faces: torch.Tensor) -> Tuple[torch.Te
     def buffer(*shape):
         return _pages.empty(shape, dtype=torch.float64, device=vertices.device)
 
-    corners = buffer(3, 3 * n_faces)
-    for coordinate, column in zip(points, corners):
-        torch.index_select(coordinate, 0, faces.reshape(-1), out=column)
-    # (3, F) each: coordinate by face.
-    x0, x1, x2 = corners.view(3, n_faces, 3).unbind(2)
+    corner_index = faces.reshape(-1)
+    corners = buffer(n_faces, 3)
     from_last, to_second, cross = buffer(n_faces, 3), buffer(n_faces, 3), buffer(n_faces, 3)
-    torch.sub(x0, x2, out=from_last.t())
-    torch.sub(x1, x0, out=to_second.t())
-    bbox_diag = _bbox_diag(corners)
-    # x2 − x0 (exactly −from_last) in the spent x1 row: the mesh's own _face_cross formula.
-    torch.linalg.cross(to_second, torch.sub(x2, x0, out=x1).t(), dim=1, out=cross)
+    extent = points.new_empty(3)
+    for coordinate, (x0, x1, x2), edge_to_first, edge_to_second, span in zip(
+        points, [corners.unbind(1)] * 3, from_last.unbind(1), to_second.unbind(1), extent
+    ):
+        torch.index_select(coordinate, 0, corner_index, out=corners.view(-1))
+        # Coordinate by coordinate: aminmax along a dimension is several times slower on the CPU.
+        lowest, highest = torch.aminmax(corners)
+        span.copy_(highest - lowest)
+        torch.sub(x0, x2, out=edge_to_first)
+        torch.sub(x1, x0, out=edge_to_second)
+    bbox_diag = _bbox_diag(points, corner_index, extent)
+    torch.linalg.cross(to_second, from_last, dim=1, out=cross).neg_()
     return from_last, to_second, cross, bbox_diag
 
 
