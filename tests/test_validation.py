@@ -315,3 +315,18 @@ def test_fold_overs_are_every_folded_neighbour_pair_once(monkeypatch, chunk):
     assert len(expected) > 3 and len(found) == len(pairs)
     assert found.keys() == expected.keys()
     assert all(abs(found[pair] - expected[pair]) < 1e-12 for pair in expected)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_mesh_scale_leaves_out_vertices_with_a_non_finite_coordinate(bad):
+    # Repair and reports measure such meshes: the scale is the box of the finite vertices alone.
+    from torchflow.validation import _face_vectors
+
+    vertices = torch.tensor([[0.0, 0, 0], [2, 0, 0], [0, 1, 0], [9, 9, 9], [0, 0, 3]], dtype=torch.float64)
+    faces = torch.tensor([[0, 1, 2], [1, 3, 2], [0, 2, 4]])
+    vertices[3, 1] = bad
+    *_, bbox_diag = _face_vectors(vertices, faces)
+    assert bbox_diag == pytest.approx((2**2 + 1**2 + 3**2) ** 0.5, rel=1e-15)
+    vertices[3] = 9.0
+    *_, bbox_diag = _face_vectors(vertices, faces)
+    assert bbox_diag == pytest.approx(3 * 9**0.5 * 3**0.5, rel=1e-15)
