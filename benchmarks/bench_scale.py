@@ -145,6 +145,7 @@ def run_child(n_vertices, scipy_max, render, save, threads=None, clock="wall", o
         "n_vertices": n_vertices, "order": order, "memory": memory, "renumbering": renumbering, "seconds": seconds, "peak_gb": peak, "scipy": scipy_seconds,
         "products": info.matvecs, "steps": info.accepted_steps, "m_max": info.krylov_m_max,
         "m_max_reason": info.krylov_m_max_reason, "products_again": lines.info.matvecs,
+        "basis_in_samples": info.basis_in_output,
         "page_faults": usage_after.ru_minflt - usage_before.ru_minflt,
         "system_seconds": usage_after.ru_stime - usage_before.ru_stime,
     }))
@@ -187,7 +188,7 @@ def host_probe():
 
 def _median_rows(runs):
     first = runs[0]
-    row = {key: first[key] for key in ("n_vertices", "order", "memory", "products", "steps", "m_max", "m_max_reason", "products_again")}
+    row = {key: first[key] for key in ("n_vertices", "order", "memory", "products", "steps", "m_max", "m_max_reason", "products_again", "basis_in_samples")}
     renumberings = [run["renumbering"] for run in runs if run["renumbering"] is not None]
     row["renumbering"] = statistics.median(renumberings) if renumberings else None
     for key in ("seconds", "peak_gb"):
@@ -285,7 +286,7 @@ def main(argv=None):
                   f"{scipy_time / whole:.1f}×" if scipy_time else "—",
                   f"{scipy_time / s[LATER[0]]:.1f}×" if scipy_time else "—",
                   f"{row['products']}, {row['products_again']}",
-                  f"m ≤ {row['m_max']}, {row['steps']} step(s)",
+                  f"m ≤ {row['m_max']}, {row['steps']} step(s)" + (", in the samples" if row["basis_in_samples"] else ""),
                   f"{row['page_faults'] / 1e6:.2f}", f"{row['system_seconds']:.2f}",
                   f"{row['peak_gb']['escape check']:.2f}", f"{max(row['peak_gb'].values()):.2f}"]
         lines.append("| " + " | ".join(cells) + " |")

@@ -52,6 +52,10 @@ class ExpmInfo:
     krylov_m_max_reason : str or None
         Why that size: the ``m_max`` default or option, n (the whole space), or the
         memory budget (``max_memory``), with the figures.
+    basis_in_output : bool
+        For ``"krylov"``: a sweep was computed in one step whose basis was built in the rows
+        of the output it then filled, with no buffer of its own (the first touch of one is a
+        page fault per 4 KiB on the CPU); see ``krylov._output_rows_for_basis``.
     adjoint : str or None
         Set by the backward of a differentiable call: ``"chebyshev (degree d)"`` or
         ``"solver"`` (see ``adjoint`` of :func:`~torchflow.expm.expm_multiply`).
@@ -72,4 +76,5 @@ class ExpmInfo:
     chosen: Optional[str] = None
     krylov_m_max: Optional[int] = None
     krylov_m_max_reason: Optional[str] = None
+    basis_in_output: bool = False
     adjoint: Optional[str] = None

@@ -11,7 +11,8 @@ with the error estimate err(h) = β |[exp(h Ĥ)]_{m+1,1}|, Ĥ = [[H_m, 0], [h_{m
 basis grows until a step to the end of the sweep meets tol (up to ``m_max``, or what
 ``max_memory`` allows), then the step size adapts on that basis. Orthogonalisation is
 incomplete (a short recurrence) or full (CGS2), ``orth="auto"`` choosing; the basis
-lives in the pooled buffer of :mod:`.workspace`. Design notes: docs/EXPM.md.
+lives in the pooled buffer of :mod:`.workspace`, or at first in the output rows it will
+fill (:func:`_output_rows_for_basis`). Design notes: docs/EXPM.md.
 """
 import functools
 import itertools
@@ -50,6 +51,11 @@ _LONG_NORM = 2**15
 _EPS64 = torch.finfo(torch.float64).eps
 # orth="auto" with n up to this: full orthogonalisation, basis up to n (exact after n blocks).
 FULL_BELOW = 128
+# A sweep's first basis in its output rows (see _output_rows_for_basis): at least this many
+# rows and this many entries per block; whether it will fit is foreseen after _FORESEE_AT blocks.
+_OUTPUT_BASIS_ROWS = 9
+_OUTPUT_BASIS_ENTRIES = 2**16
+_FORESEE_AT = 4
 
 
 class Arnoldi:
@@ -82,9 +88,27 @@ class Arnoldi:
         self.scale_seen = torch.zeros((), dtype=torch.float64, device=operator.device)
         self.breakdown_factor = 100 * torch.finfo(self.dtype).eps
 
-    def like(self, buffer):
-        """A new recurrence of this kind on the same operator and sizes, in ``buffer``."""
-        return Arnoldi(self.operator, self.m_max, self.k, buffer)
+    def like(self, buffer, m_max=None):
+        """A new recurrence of this kind on the same operator and sizes (or ``m_max``), in ``buffer``."""
+        return Arnoldi(self.operator, self.m_max if m_max is None else m_max, self.k, buffer)
+
+    def moved(self, m_max, buffer):
+        """This recurrence as it stands, its blocks copied into ``buffer``, with room for ``m_max``.
+
+        For a basis that outgrows the output rows it was started in (see
+        :func:`_output_rows_for_basis`): the recurrence goes on where it was.
+        """
+        other = self.like(buffer, m_max)
+        other.V[: self.size + 1].copy_(self.V[: self.size + 1])
+        other._continue_from(self)
+        return other
+
+    def _continue_from(self, other):
+        """Take over the state of ``other`` (same operator and k) after its blocks were copied in."""
+        j = other.size
+        self.H[: j + 1, :j] = other.H[: j + 1, :j]
+        for name in ("start_weights", "weights", "root_weights", "size", "broken", "scale_seen"):
+            setattr(self, name, getattr(other, name))
 
     def start(self, X, weights):
         """Reset the basis to V_1 = X / β, β = ‖X‖_w; returns β (0-d float64).
@@ -278,6 +302,34 @@ def _segments(bounds, segment_cost):
     return list(zip(cuts, lowers, uppers))
 
 
+def _output_rows_for_basis(problem, result, sweep, size):
+    """The rows of ``result`` that hold the outputs of ``sweep``, flat, as the buffer of its first basis; or None.
+
+    A step's outputs are combined from its basis only once the basis is complete, so until
+    then the rows they will fill can hold the basis (block i in the sweep's i-th output row,
+    the step's combine reading each column tile of the basis before writing it): no buffer of
+    its own, whose first touch on the CPU is a page fault per 4 KiB (at |V| = 163842 with 30
+    samples, 110 MB: 0.17 against 0.20 s for a first call). That takes outputs that are
+    consecutive rows in time order and of the working dtype, a grid of ``_OUTPUT_BASIS_ROWS``
+    times or more, blocks of ``_OUTPUT_BASIS_ENTRIES`` entries or more (below that, buffers
+    come from the allocator's own reused memory), and no pooled buffer that would serve (a
+    later call on a warm pool pays no fault). The caller leaves out bases that the memory
+    budget shortened (their steps are many and long: at 2.6M vertices 3 of 36 blocks). A
+    basis that outgrows the rows, or is foreseen to (see ``_Stepper._foresee``), moves
+    into a buffer of its own; after a step that does not end the sweep the rows hold
+    outputs, and later steps take such a buffer.
+    """
+    n, k = problem.B.shape
+    rows = sweep.indices
+    if result.dtype != problem.operator.dtype or not result.is_contiguous():
+        return None
+    if len(rows) < _OUTPUT_BASIS_ROWS or n * k < _OUTPUT_BASIS_ENTRIES or rows != list(range(rows[0], rows[0] + len(rows))):
+        return None
+    if workspace.largest_pooled_bytes(result.dtype, result.device) >= (size + 1) * n * k * result.element_size():
+        return None
+    return result.view(-1)[rows[0] * n * k : (rows[-1] + 1) * n * k]
+
+
 def hessenberg_dtype(dtype):
     """float64, or complex128 for complex blocks: the small matrices' working precision."""
     return torch.complex128 if dtype.is_complex else torch.float64
@@ -376,18 +428,33 @@ def expm_multiply_krylov(
         size, info.krylov_m_max_reason = basis_size(int(m_max), n, k, operator.dtype, operator.device, max_memory)
         info.krylov_m_max = size
         stepper = _Stepper(operator.dtype, tol, "full" if full else orth, int(orth_window), int(check_every), info)
+        # replace: a pooled basis too small for this one is freed first (memory.basis_size counts it).
+        stepper.size_limit = size
+        stepper.take_buffer = functools.partial(
+            workspace.take, (size + 1) * n * k, operator.dtype, operator.device, replace=True
+        )
         try:
             for sweep in problem.sweeps:
                 if stepper.arnoldi is None:
-                    # replace: a pooled basis too small for this one is freed first (memory.basis_size counts it).
-                    buffer = workspace.take((size + 1) * n * k, operator.dtype, operator.device, replace=True)
-                    stepper.arnoldi = recurrence(operator, size, k, buffer)
+                    rows = None
+                    if observer is None and size >= int(m_max):
+                        rows = _output_rows_for_basis(problem, result, sweep, size)
+                    if rows is not None:
+                        stepper.arnoldi = recurrence(operator, min(size, len(rows) // (n * k) - 1), k, rows)
+                        stepper.in_output = True
+                        stepper.touch_output_blocks(0, _FORESEE_AT + 1)
+                    else:
+                        stepper.arnoldi = recurrence(operator, size, k, stepper.take_buffer())
                 on_step = None if observer is None else functools.partial(observer.step, sweep.sign)
                 stepper.run(sweep, problem.B, result, estimates, on_step=on_step)
-                if observer is not None and observer.keeps(sweep.sign, stepper.arnoldi):
+                if stepper.in_output:
+                    # The sweep's outputs now fill the rows its basis was built in.
+                    info.basis_in_output = True
+                    stepper.arnoldi, stepper.in_output = None, False
+                elif observer is not None and observer.keeps(sweep.sign, stepper.arnoldi):
                     stepper.arnoldi = None
         finally:
-            if stepper.arnoldi is not None:
+            if stepper.arnoldi is not None and not stepper.in_output:
                 workspace.give(stepper.arnoldi.buffer)
     info.matvecs = operator.matvecs
     info.error_estimates = estimates
@@ -404,6 +471,10 @@ class _Stepper:
 
     def __init__(self, dtype, tol, orth, window, check_every, info):
         self.arnoldi = None  # set per sweep by the caller
+        # Set by the caller: the basis size and a function that takes a buffer for it.
+        self.size_limit, self.take_buffer = None, None
+        # The basis is built in rows of the output (see _output_rows_for_basis).
+        self.in_output = False
         self.tol = tol
         self.window = None if orth == "full" else window
         self.may_fall_back = orth == "auto"
@@ -432,6 +503,7 @@ class _Stepper:
             self.spread = self._spread(reference, norms)
             remaining = length - tau
             step, local_error, beta = self._step(X, reference, remaining, length, sweep.sign)
+            arnoldi = self.arnoldi  # _step may have moved the basis out of the output
             final = step == remaining
             count = position
             while count < len(sweep.times) and (final or sweep.times[count] - tau <= step):
@@ -463,6 +535,10 @@ class _Stepper:
             estimates[outputs] = float((accumulated / torch.where(reference > 0, reference, 1.0)).max())
             position = count
             tau = length if final else tau + step
+            if self.in_output and not final:
+                # The next steps' bases would overwrite these outputs: a buffer of their own.
+                arnoldi = self.arnoldi = arnoldi.like(self.take_buffer(), self.size_limit)
+                self.in_output = False
 
     def _spread(self, reference, norms):
         """spread_c = 1 / √w_c (k,) of the step's inner product, 0 for a zero column.
@@ -547,12 +623,14 @@ class _Stepper:
         for first, lower, upper in segments:
             kept[first:count, lower:upper] = True
         flat_result = result.view(result.shape[0], -1)
-        direct = result.dtype == V.dtype and outputs == list(range(outputs[0], outputs[0] + count))
+        consecutive = outputs == list(range(outputs[0], outputs[0] + count))
+        # A basis in the output rows is read tile by tile before that tile of the outputs is written.
+        direct = result.dtype == V.dtype and consecutive and not self.in_output
         if direct:
             out = flat_result[outputs[0]:outputs[0] + count]
         else:
             buffer = torch.empty((count, min(tile, width)), dtype=V.dtype, device=V.device)
-            rows = torch.tensor(outputs, device=result.device)
+            rows = slice(outputs[0], outputs[0] + count) if consecutive else torch.tensor(outputs, device=result.device)
         # The step's end: the last output's row of ``out`` in place, else kept tile by tile.
         last = out[-1] if direct and end is None else torch.empty(width, dtype=V.dtype, device=V.device)
         if end is not None:
@@ -604,6 +682,8 @@ class _Stepper:
         while True:
             arnoldi.extend(self.window)
             m = arnoldi.size
+            if self.in_output and m == _FORESEE_AT and m < capacity:
+                arnoldi, capacity = self._foresee(remaining, capacity)
             if m < next_check and m < capacity:
                 continue
             if bool(arnoldi.broken):
@@ -612,8 +692,12 @@ class _Stepper:
                 return remaining, self._local_error(sign, remaining, beta), beta
             local_error = self._local_error(sign, remaining, beta)
             excess = self._excess(local_error, per_unit_time * remaining)
-            if excess <= 1 or m == capacity:
+            if excess <= 1:
                 break
+            if m == capacity:
+                if not (self.in_output and self.size_limit > capacity):
+                    break
+                arnoldi, capacity = self._leave_output()
             next_check, last = m + self._blocks_to_next_check(m, excess, last), (m, excess)
         step, previous = remaining, None
         while excess > 1:
@@ -641,6 +725,33 @@ class _Stepper:
             if self._excess(error, per_unit_time * longer) <= 1:
                 step, local_error = longer, error
         return step, local_error, beta
+
+    def touch_output_blocks(self, first, stop):
+        """First touch of basis blocks [first, stop) in the output rows, due anyway, by a fill:
+        page faults taken inside the sparse products cost more (163842 × 3, 28 blocks: 90
+        against 66 ms for a fill)."""
+        self.arnoldi.V[first:stop].zero_()
+
+    def _foresee(self, remaining, capacity):
+        """At ``_FORESEE_AT`` blocks in the output rows: leave them if the basis will not fit
+        (returns the recurrence and its capacity), else touch the rest of them.
+
+        The Krylov series of exp(hA) converges only once the basis is longer than about h
+        times the spread of A's spectrum, which ‖H_m‖₁ estimates from below (the flowlines'
+        D_v from |V| = 10242 to 655362 and t from 0.05 to 0.4 r_M: the size a step took
+        was at least h‖H_4‖₁, h the step still to go, and at most 1.2 h‖H_8‖₁ + 6). Moving
+        out then copies a few blocks, not a full basis.
+        """
+        if capacity < self.size_limit and remaining * float(self.arnoldi.hessenberg_norm()) >= capacity:
+            return self._leave_output()
+        self.touch_output_blocks(_FORESEE_AT + 1, capacity + 1)
+        return self.arnoldi, capacity
+
+    def _leave_output(self):
+        """Move the basis from the output rows into a buffer of its own; returns it and its capacity."""
+        self.arnoldi = self.arnoldi.moved(self.size_limit, self.take_buffer())
+        self.in_output = False
+        return self.arnoldi, self.arnoldi.V.shape[0] - 1
 
     def _blocks_to_next_check(self, m, excess, last):
         """Blocks to add before the next convergence check, from this one (m, excess) and ``last``.

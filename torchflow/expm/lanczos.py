@@ -86,8 +86,14 @@ class Lanczos(Arnoldi):
         self.blocks, self.rows = self.V.unbind(0), self.flat.unbind(0)
         self._eigen = None
 
-    def like(self, buffer):
-        return Lanczos(self.operator, self.m_max, self.k, buffer, self.structure)
+    def like(self, buffer, m_max=None):
+        return Lanczos(self.operator, self.m_max if m_max is None else m_max, self.k, buffer, self.structure)
+
+    def _continue_from(self, other):
+        # H is written from α and β when read (from column 0: nothing written here yet).
+        for name in ("start_weights", "weights", "root_weights", "real_weights", "size", "broken", "scale", "scale_seen"):
+            setattr(self, name, getattr(other, name))
+        self.alphas, self.betas = list(other.alphas), list(other.betas)
 
     @property
     def H(self):

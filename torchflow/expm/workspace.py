@@ -9,7 +9,9 @@ sparse product on all threads, and on huge pages the first call took 0.47 s agai
 session). Repeated calls (new fields in a training loop, benchmarks) and the adjoint
 (which needs a forward basis, a λ basis and an accumulator of the same size at once)
 therefore reuse buffers: a call takes the smallest pooled buffer that is large enough,
-or a new one, and hands it back when done. The pool keeps at most ``CAPACITY`` buffers
+or a new one, and hands it back when done. (On an empty pool a sweep's first basis is
+built in the output rows it will fill, and takes a buffer only if it outgrows them: see
+:func:`torchflow.expm.krylov._output_rows_for_basis`.) The pool keeps at most ``CAPACITY`` buffers
 per (dtype, device) between calls, the largest ones; :func:`release_workspace` frees
 them. On CUDA the caching allocator does the same already and the pool changes nothing.
 
