@@ -80,7 +80,7 @@ def test_a_basis_that_fits_is_built_in_the_output_and_leaves_nothing_pooled(move
 
 
 @pytest.mark.parametrize("kind, t_max", [("advection", 0.01), ("diffusion", 1e-7)])
-def test_a_basis_foreseen_not_to_fit_moves_out_after_four_blocks(moves, kind, t_max):
+def test_a_basis_foreseen_not_to_fit_moves_out_after_a_few_blocks(moves, kind, t_max):
     A, B = _circulant(kind), _blocks()
     times = torch.linspace(0, t_max, 30, dtype=torch.float64)
     (result, info), (plain, plain_info), pooled = _twice(A, B, times)
@@ -93,11 +93,11 @@ def test_a_basis_foreseen_not_to_fit_moves_out_after_four_blocks(moves, kind, t_
 
 
 def test_a_basis_that_outgrows_the_rows_moves_out_when_full(moves):
-    # 12 times: 11 output rows, room for 10 blocks; h‖H_4‖₁ stays below that, the step needs 21.
+    # 16 times: 15 output rows, room for 14 blocks; h‖H_8‖₁ ≈ 8 stays below that, the step needs 21.
     A, B = _circulant("advection"), _blocks()
-    times = torch.linspace(0, 2e-4, 12, dtype=torch.float64)
+    times = torch.linspace(0, 2e-4, 16, dtype=torch.float64)
     (result, info), (plain, plain_info), _ = _twice(A, B, times)
-    assert moves == [10]
+    assert moves == [14]
     assert info.krylov_sizes == plain_info.krylov_sizes == [21]
     assert torch.equal(result, plain)
     torch.testing.assert_close(result, _exact("advection", B, times), rtol=0, atol=1e-7 * float(B.abs().max()))

@@ -53,9 +53,9 @@ _EPS64 = torch.finfo(torch.float64).eps
 FULL_BELOW = 128
 # A sweep's first basis in its output rows (see _output_rows_for_basis): at least this many
 # rows and this many entries per block; whether it will fit is foreseen after _FORESEE_AT blocks.
-_OUTPUT_BASIS_ROWS = 9
+_OUTPUT_BASIS_ROWS = 12
 _OUTPUT_BASIS_ENTRIES = 2**16
-_FORESEE_AT = 4
+_FORESEE_AT = 8
 
 
 class Arnoldi:
@@ -738,9 +738,10 @@ class _Stepper:
 
         The Krylov series of exp(hA) converges only once the basis is longer than about h
         times the spread of A's spectrum, which ‖H_m‖₁ estimates from below (the flowlines'
-        D_v from |V| = 10242 to 655362 and t from 0.05 to 0.4 r_M: the size a step took
-        was at least h‖H_4‖₁, h the step still to go, and at most 1.2 h‖H_8‖₁ + 6). Moving
-        out then copies a few blocks, not a full basis.
+        D_v from |V| = 10242 to 655362 and t from 0.05 to 0.4 r_M, 16 one-step calls: the
+        size m a step took, h the step still to go, was h‖H_8‖₁ + 4 to 1.2 h‖H_8‖₁ + 6; after
+        4 blocks h‖H_4‖₁ was 2.5 to 4 times below m, too loose to tell). Moving out then
+        copies 9 blocks, not a full basis.
         """
         if capacity < self.size_limit and remaining * float(self.arnoldi.hessenberg_norm()) >= capacity:
             return self._leave_output()
