@@ -6,7 +6,8 @@ in units of r_M. Writes the E(e_th) curves (percentage of vertices whose max sam
 error is below e_th) as a PNG and a markdown table, and times the whole computation
 (build D_v + exponential + escape check) next to scipy's expm_multiply on the same operator
 and grid: for a new field on a mesh whose D_v pattern is cached, and for a first call that
-builds the pattern too.
+builds the pattern too. The same flowlines with ``scheme="stable"`` (docs/STABLE.md) give
+the stable scheme's error beside the thesis's.
 
     python benchmarks/analytic_sphere.py                 # levels 3..7, PNG in benchmarks/out
     python benchmarks/analytic_sphere.py --levels 3 4 --repeats 1
@@ -49,7 +50,10 @@ def run_level(level, repeats, n_samples=30):
         )
         exact = case.exact_flow(mesh.vertices, result.times)
         worst = sample_errors(result.points, exact, mesh.characteristic_length).max(0).values
-        row[name] = {"max": float(worst.max()), "seconds": seconds, "first": first_seconds, "matvecs": result.info.matvecs}
+        stable_seconds, stable = median_time(lambda: flowlines(mesh, case.field, t, n_samples, scheme="stable"), repeats)
+        stable_worst = sample_errors(stable.points, exact, mesh.characteristic_length).max()
+        row[name] = {"max": float(worst.max()), "seconds": seconds, "first": first_seconds, "matvecs": result.info.matvecs,
+                     "scheme": result.scheme.scheme, "stable_max": float(stable_worst), "stable_seconds": stable_seconds}
         curves[f"{name}, {mesh.n_vertices} vertices"] = (THRESHOLDS, error_curve(worst, THRESHOLDS).numpy())
         if name == "grad Z":
             D = CovariantDerivative(mesh)(case.field)
@@ -93,6 +97,18 @@ def main(argv=None):
         lines.append(
             f"| {r['n_vertices']} | {g['max']:.2e} | {j['max']:.2e} | {g['seconds']:.3f} | {g['first']:.3f} | {g['matvecs']} | "
             f"{r['scipy_seconds']:.3f} | {r['scipy_seconds'] / g['seconds']:.1f}× | {r['vs_scipy']:.1e} |"
+        )
+    lines += ["", "The schemes (`flowlines(scheme=...)`): which derivation the default `auto` ran, the thesis's D_v beside "
+              "`stable`, the monotone S_v with its normal drift removed. Max error in r_M, seconds for a new field:", "",
+              "| |V| | auto ran | thesis, grad Z | stable, grad Z | ratio | thesis, J grad Z | stable, J grad Z | ratio "
+              "| auto (s), grad Z | stable (s), grad Z |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        g, j = r["grad Z"], r["J grad Z"]
+        lines.append(
+            f"| {r['n_vertices']} | {g['scheme']}, {j['scheme']} | {g['max']:.2e} | {g['stable_max']:.2e} | "
+            f"{g['stable_max'] / g['max']:.2f} | {j['max']:.2e} | {j['stable_max']:.2e} | {j['stable_max'] / j['max']:.2f} | "
+            f"{g['seconds']:.3f} | {g['stable_seconds']:.3f} |"
         )
     lines += ["", "E(e_th), percentage of vertices with max error below e_th:", ""]
     probes = [1e-4, 3e-4, 1e-3, 3e-3]

@@ -351,7 +351,7 @@ def test_no_finite_flowline_writes_nothing_and_exits_1(workspace, capsys, monkey
         return torch.ones(mesh.n_vertices, dtype=torch.bool)
 
     monkeypatch.chdir(workspace)
-    monkeypatch.setattr(module, "escaped_flowlines", all_escaped)
+    monkeypatch.setattr(module, "escape_mask", all_escaped)
     before = snapshot(workspace)
     code, out, err = run_cli(["flow", "mesh.obj", "--out", "p.png", "--save", "l.npz", "--n", "3", "--quiet"], capsys)
     assert code == 1 and one_line(err) and "every flowline escaped" in err

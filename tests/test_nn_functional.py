@@ -54,7 +54,7 @@ def test_list_of_meshes_block_meets_tol_per_mesh_at_different_scales(small):
     v = [scale * random_tangent_field(mesh, seed=i) for i, (mesh, scale) in enumerate(zip(scaled, scales))]
     times = torch.linspace(0, 0.2, 3, dtype=torch.float64)
     for batch in ("block", "loop"):
-        outs = flow(scaled, v, times=times, batch=batch)
+        outs = flow(scaled, v, times=times, batch=batch, scheme="thesis")  # random fields leave the box
         assert [tuple(o.shape) for o in outs] == [(3, m.n_vertices, 3) for m in scaled]
         for mesh, field, out in zip(scaled, v, outs):
             assert relative_error(out, dense_flow(mesh, field, mesh.vertices, times)) < 1e-8

@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .schemes import SCHEMES
+
 FIELDS = ("lb", "grad-z", "rot-z")
 METHODS = ("krylov", "taylor", "ode")
 VIEWS = ("iso", "front", "back", "side", "top", "bottom")
@@ -212,6 +214,7 @@ def _plain_words(caught):
     from .expm import ExpmOverflowWarning
     from .flow import FlowlineEscapeWarning
     from .operators import NonTangentFieldWarning
+    from .schemes import SchemeWarning
     from .validation import MeshWarning
 
     lines = []
@@ -219,8 +222,8 @@ def _plain_words(caught):
         message, category = str(record.message), record.category
         if "Sparse CSR tensor support is in beta" in message:
             continue  # about torch's API, not about this run
-        if issubclass(category, FlowlineEscapeWarning):
-            continue  # the escaped-flowlines line says it
+        if issubclass(category, (FlowlineEscapeWarning, SchemeWarning)):
+            continue  # the escaped-flowlines and scheme lines say it
         if issubclass(category, MeshWarning):
             lines.append(f"note: the mesh has {message}")
         elif issubclass(category, ExpmOverflowWarning):
@@ -269,7 +272,7 @@ def _flow_and_render(mesh, args, mesh_label):
     clock["field"] = time.perf_counter() - start
     _advance(bar, "exponential")
     start = time.perf_counter()
-    result = flowlines(mesh, v, t, n, method=args.method, **options)
+    result = flowlines(mesh, v, t, n, method=args.method, scheme=args.scheme, **options)
     clock["flow"] = time.perf_counter() - start
     escaped = int(result.escaped.sum())
     usable = escaped < mesh.n_vertices
@@ -300,7 +303,8 @@ def _flow_and_render(mesh, args, mesh_label):
         + (f"; eigenpairs cached in {args.cache_dir}" if args.field == "lb" and args.cache_dir else
            "; --cache-dir DIR keeps its eigenpairs for the next run" if args.field == "lb" else "") + ")",
         f"flow: t = {args.t:g} r_M = {t:.4g}, {result.n_samples} samples from every vertex ({clock['flow']:.2f} s)",
-        f"solver: {info.method}, {info.matvecs} products with D_v"
+        f"scheme: {result.scheme.scheme} ({result.scheme.reason})",
+        f"solver: {info.method}, {info.matvecs} products with " + ("D_v" if result.scheme.scheme == "thesis" else "S_v")
         + (f", {info.accepted_steps} steps" if info.accepted_steps is not None else "")
         + (f", estimated error {info.error_estimate:.1e}" if info.error_estimate is not None else "")
         + (f"; Krylov basis of at most {info.krylov_m_max} blocks to fit --max-memory"
@@ -409,6 +413,9 @@ def _flow_options(parser, default_out):
     parser.add_argument("--n", type=_number(int, 2, what="at least 2 (the start and the end)"), default=None,
                         help="samples per flowline (default: 300 t / r_M, at least 2)")
     parser.add_argument("--method", choices=METHODS, default="krylov", help="exponential solver (default: krylov)")
+    parser.add_argument("--scheme", choices=SCHEMES, default="auto",
+                        help="derivation: thesis (D_v), stable (monotone, cannot blow up), auto (thesis where its flow "
+                             "stays bounded, else stable; default)")
     parser.add_argument("--max-memory", type=_number(float, 1e-3, finite=True, what="a positive number of GB"),
                         default=DEFAULT_MAX_MEMORY_GB,
                         help=f"refuse a solve needing more GB than this for samples and basis (default: {DEFAULT_MAX_MEMORY_GB:g})")

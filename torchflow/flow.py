@@ -27,10 +27,13 @@ import numpy as np
 import torch
 
 from ._files import atomic_path
-from .expm import expm_multiply
+from .expm import default_tol, expm_multiply
 from .expm.memory import check_solve_memory
 from . import time_grid
 from .operators import CovariantDerivative
+from .schemes import (
+    SchemeChoice, SchemeWarning, check_scheme, range_certificate, release_warnings, stable_flow, thesis_attempt
+)
 
 
 #: Samples × coordinates per block of the escape check: 2 MB of float64, L3-sized (at 163842
@@ -57,6 +60,7 @@ class Flowlines:
         steps, Krylov sizes, error estimate)
     escaped : (|V|,) bool tensor, flowlines that moved further than the speed bound
     escape_factor : float, the margin of that bound in units of the local edge length
+    scheme : SchemeChoice, the derivation that ran (``"thesis"`` or ``"stable"``) and why
     """
 
     points: torch.Tensor
@@ -66,6 +70,7 @@ class Flowlines:
     info: object = None
     escaped: torch.Tensor = None
     escape_factor: float = 1.0
+    scheme: SchemeChoice = None
     _distances: torch.Tensor = dataclass_field(default=None, repr=False)
 
     @property
@@ -159,6 +164,7 @@ def flowlines(
     times=None,
     method="krylov",
     tol=None,
+    scheme="auto",
     strict=False,
     project=False,
     escape_factor=1.0,
@@ -184,6 +190,14 @@ def flowlines(
         Explicit sample times instead of t and n (monotone, any start).
     method, tol, **options
         Passed to :func:`torchflow.expm_multiply` ("krylov", "taylor", "ode", "dense").
+    scheme : {"auto", "thesis", "stable"}
+        The derivation (:mod:`torchflow.schemes`): ``"thesis"`` D_v = I_FV [v]•ᵀ grad;
+        ``"stable"`` the monotone S_v, whose samples stay near the mesh's convex hull on any
+        mesh (within 1/4 · |t| · max|v|), first order and diffusive but corrected for its
+        normal drift; ``"auto"`` (default) the thesis's flow where every sample stays within
+        the mesh's bounding box widened by 10 % and within the speed bound, the stable one
+        otherwise, with a :class:`~torchflow.schemes.SchemeWarning`. ``Flowlines.scheme``
+        says which ran and why.
     strict : bool
         Raise instead of warning when v is not tangent.
     project : bool
@@ -196,8 +210,8 @@ def flowlines(
     escape_factor : float
         Margin, in local edge lengths, of the escape test (see the module notes).
     operator : CovariantDerivative, optional
-        The D_v builder; default the one cached on the mesh
-        (:meth:`CovariantDerivative.of`), so the pattern is computed once per mesh.
+        The thesis's D_v builder (schemes "thesis" and "auto"); default the one cached on
+        the mesh (:meth:`CovariantDerivative.of`), so the pattern is computed once per mesh.
     out : (n, |V|, 3) tensor, optional
         Where to write the samples (reused across calls, e.g. at millions of vertices,
         where the samples are the largest array: 1.9 GB for 30 samples of 2.6M vertices
@@ -230,20 +244,53 @@ def flowlines(
         out = torch.empty((len(sample_times), mesh.n_vertices, 3), dtype=sample_dtype, device=mesh.device)
     elif sample_dtype is not None and out.dtype != sample_dtype:
         raise TypeError(f"out has dtype {out.dtype} but sample_dtype is {sample_dtype}; give one of them")
-    build = CovariantDerivative.of(mesh) if operator is None else operator
-    D = build(v, strict=strict)
-    points, info = expm_multiply(
-        D, mesh.vertices, sample_times, method=method, tol=tol, return_info=True, out=out, **options
-    )
-    escaped = escaped_flowlines(mesh, v, points, sample_times, factor=escape_factor)
+    check_scheme(scheme)
+    solve_options = dict(method=method, tol=tol, out=out, **options)
+    choice = SchemeChoice("stable", "asked for")
+    if scheme != "stable":
+        build = CovariantDerivative.of(mesh) if operator is None else operator
+        D = build(v, strict=strict)
+        def solve():
+            return expm_multiply(D, mesh.vertices, sample_times, return_info=True, **solve_options)
+
+        (points, info), held = thesis_attempt(solve) if scheme == "auto" else (solve(), [])
+        escaped = escape_mask(mesh, v, points, sample_times, factor=escape_factor)
+        choice = SchemeChoice("thesis", "asked for")
+        if scheme == "auto":
+            failed = escaped | range_certificate(
+                mesh.vertices, points, default_tol(mesh.dtype, tol), extent=mesh.bbox_diagonal
+            )
+            count = int(failed.sum())
+            if count:
+                first = torch.nonzero(failed).flatten()[:5].tolist()
+                choice = SchemeChoice("stable", f"{count} of {mesh.n_vertices} thesis flowlines left the bounding box "
+                                      f"widened by 10 % or the speed bound (first vertices {first})", failed)
+                warnings.warn(f"scheme='auto' ran the stable derivation: {choice.reason}. See Flowlines.scheme.",
+                              SchemeWarning, stacklevel=2)
+            else:
+                choice = SchemeChoice("thesis", "every thesis flowline stayed within the bounding box widened by 10 % "
+                                      "and the speed bound", failed)
+            release_warnings(held, replaced=choice.scheme == "stable")
+    if choice.scheme == "stable":
+        points, info = stable_flow(mesh, v, mesh.vertices, sample_times, flowlines=True, strict=strict,
+                                   check=scheme == "stable", **solve_options)
+        escaped = escape_mask(mesh, v, points, sample_times, factor=escape_factor)
+    warn_escaped(escaped, escape_factor)
     distances = None
     if project:
         points, distances = closest_points(mesh, points, progress=points.shape[0] * points.shape[1] > 10**6)
-    return Flowlines(points, sample_times, mesh, v, info, escaped, escape_factor, distances)
+    return Flowlines(points, sample_times, mesh, v, info, escaped, escape_factor, scheme=choice, _distances=distances)
 
 
 def escaped_flowlines(mesh, v, points, times, *, factor=1.0):
-    """(|V|,) bool: flowlines with a sample beyond the speed bound, with a warning.
+    """(|V|,) bool: flowlines with a sample beyond the speed bound (see :func:`escape_mask`), with a warning."""
+    escaped = escape_mask(mesh, v, points, times, factor=factor)
+    warn_escaped(escaped, factor, stacklevel=3)
+    return escaped
+
+
+def escape_mask(mesh, v, points, times, *, factor=1.0):
+    """(|V|,) bool: flowlines with a sample beyond the speed bound.
 
     Sample i of flowline p has escaped when it is not finite or when a coordinate of its
     displacement exceeds the bound, max_c |points[i, p, c] − X_p,c| > |times[i]| · max_f |v_f|
@@ -271,15 +318,18 @@ def escaped_flowlines(mesh, v, points, times, *, factor=1.0):
         # a reduction over them and the size-3 coordinate axis together is several times slower.)
         torch.amax(displacement, dim=0, out=farthest[rows])
     # Written as not-within so that NaN samples count as escaped too.
-    escaped = ~(farthest.amax(1) <= factor * mesh.local_edge_lengths)
+    return ~(farthest.amax(1) <= factor * mesh.local_edge_lengths)
+
+
+def warn_escaped(escaped, factor, *, stacklevel=3):
+    """A :class:`FlowlineEscapeWarning` naming the escaped flowlines, if any."""
     count = int(escaped.sum())
     if count:
         first = torch.nonzero(escaped).flatten()[:5].tolist()
         warnings.warn(
-            f"{count} of {mesh.n_vertices} flowlines moved further than the field's speed allows "
+            f"{count} of {escaped.shape[0]} flowlines moved further than the field's speed allows "
             f"(by more than {factor:g} local edge lengths; first vertices {first}): the flow blew up, "
             "typically on folded or very irregular triangles. See Flowlines.escaped.",
             FlowlineEscapeWarning,
-            stacklevel=2,
+            stacklevel=stacklevel,
         )
-    return escaped

@@ -19,6 +19,7 @@ class MeshCache:
     #: Entries that are not mesh attributes: name → what it holds and who keeps it.
     ENTRIES = {
         "covariant_derivative": "CovariantDerivative.of(mesh): D_v's one-ring CSR pattern and the geometry it reads",
+        "stable_derivative": "StableDerivative.of(mesh): the monotone derivation's entry rows and edge vectors",
         "lb_eigenpairs": "fields.laplace_beltrami_eigenpairs: the most eigenpairs solved so far, (values, vectors)",
         "heat_geodesic": "geodesic: the heat methods' solvers (factorisations, intrinsic triangulations), by method",
     }

@@ -339,7 +339,7 @@ def _fold_caution(pairs: torch.Tensor, cosines: torch.Tensor, fold_cos: float) -
     return (
         f"{_plural(len(pairs), 'fold-over')} (neighbouring faces with normal cosine < {fold_cos}): first "
         f"{_listing(examples, len(pairs))} — the surface doubles back there, which makes "
-        "the flow blow up"
+        "the thesis's flow blow up (scheme='auto' then runs the stable one)"
     )
 
 

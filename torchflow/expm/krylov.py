@@ -499,6 +499,13 @@ class _Stepper:
         accumulated = torch.zeros_like(reference)
         while position < len(sweep.times):
             norms = column_norms(X)
+            if not bool(torch.isfinite(norms).all()):
+                # The flow overflowed (a step's end is inf or NaN): no later step is finite
+                # either, and its NaN step size would never advance. The outputs left say so.
+                for p in range(position, len(sweep.times)):
+                    result[sweep.indices[p]] = math.nan
+                estimates[[sweep.indices[p] for p in range(position, len(sweep.times))]] = math.inf
+                break
             reference = torch.maximum(reference, norms)
             self.spread = self._spread(reference, norms)
             remaining = length - tau
@@ -785,4 +792,5 @@ class _Stepper:
         """max over columns of error / allowance (0 for columns with nothing to resolve)."""
         # Not clamped to the smallest normal float: a subnormal B has subnormal allowances.
         ratio = torch.where(allowance > 0, local_error / torch.where(allowance > 0, allowance, 1.0), 0.0)
-        return float(ratio.max())
+        # A step so long that exp(hH) overflows estimates NaN: that is a step to shrink, not to accept.
+        return float(ratio.nan_to_num(nan=math.inf).max())

@@ -8,6 +8,14 @@ and the I_FV weights) is cached on each :class:`~torchflow.TriMesh` by
 once per mesh, and every later call costs one gather and segment sum per field plus
 the solve.
 
+Schemes (:mod:`torchflow.schemes`): ``scheme="auto"`` (default) keeps the thesis's D_v for a
+field whose output stays within its features' range widened by twice the range on either side
+(column by column; for the default features, the positions, within the bounding box widened by
+10 % of its diagonal, as :func:`torchflow.flowlines`), and solves the others with the monotone
+S_v, which keeps every output within its features' range. So no field's output leaves its
+features' range by more than twice the range, whatever the mesh: max|out| ≤ 5 max|features|.
+``return_info=True`` says which ran for each field, and why.
+
 Batches: a (B, |F|, 3) stack of fields on one mesh, or lists of meshes, fields and
 features. ``batch="block"`` solves the whole batch as one block-diagonal system
 diag(D_1, …, D_B) (one Krylov basis, one product per step for all fields);
@@ -15,13 +23,19 @@ diag(D_1, …, D_B) (one Krylov basis, one product per step for all fields);
 benchmarks/bench_training.py (see ``batch="auto"``).
 """
 import math
+import warnings
+from dataclasses import dataclass
+from typing import List
 
 import torch
 
 from .. import time_grid
 from ..expm import default_tol, expm_multiply
 from ..mesh import TriMesh
-from ..operators import CovariantDerivative, csr_tensor
+from ..operators import CovariantDerivative, StableDerivative, csr_tensor
+from ..schemes import (
+    SchemeChoice, SchemeWarning, check_scheme, range_certificate, release_warnings, stable_flow, thesis_attempt
+)
 
 BATCH_MODES = ("auto", "block", "loop")
 
@@ -74,7 +88,29 @@ def _check_one_mesh(mesh, v, features):
     return fields, features, batched
 
 
-def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov", tol=None, batch="auto"):
+@dataclass
+class FlowInfo:
+    """What one call of :func:`flow` did, field by field.
+
+    Fields are in the order of the batch (B fields on one mesh), or of the list of meshes
+    and each one's batch.
+
+    Attributes
+    ----------
+    schemes : list of :class:`~torchflow.schemes.SchemeChoice`
+        The derivation each field ran (``.scheme``), why (``.reason``), and the rows of the
+        thesis's output that left their range (``.escaped``, (|V|,) bool; None where the
+        thesis's flow was not computed).
+    amplification : list of float
+        max|output| / max|features| of each field (1 for all-zero features).
+    """
+
+    schemes: List[SchemeChoice]
+    amplification: List[float]
+
+
+def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov", tol=None, batch="auto",
+         scheme="auto", return_info=False):
     """Transport features along tangent fields: exp(s_i D_v) · features at n times.
 
     Parameters
@@ -95,27 +131,47 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
         How B fields (or a list of meshes with equal times) are solved: ``"block"`` as one
         block-diagonal system, ``"loop"`` one after the other, ``"auto"`` block while the
         batch has at most ``BLOCK_MAX_VERTICES`` vertices in all.
+    scheme : {"auto", "thesis", "stable"}
+        The derivation (see the module notes): ``"thesis"`` D_v, ``"stable"`` the monotone
+        S_v (outputs within the features' range), ``"auto"`` the thesis's where its output
+        stays within the range widened as the module notes say, with a
+        :class:`~torchflow.schemes.SchemeWarning` for the fields that fell back to S_v.
+    return_info : bool
+        Also return a :class:`FlowInfo`.
 
     Returns
     -------
-    (n, |V|, C) tensor, (B, n, |V|, C) for a batch, or a list of these for a list of meshes.
+    (n, |V|, C) tensor, (B, n, |V|, C) for a batch, or a list of these for a list of meshes;
+    with ``return_info=True`` a pair (that, FlowInfo).
 
     Gradients reach v, the features, and the vertex positions where ``mesh.vertices``
-    requires grad.
+    requires grad (through the scheme that ran).
     """
     if batch not in BATCH_MODES:
         raise ValueError(f"batch must be one of {BATCH_MODES}, got {batch!r}")
+    check_scheme(scheme)
     if isinstance(mesh, (list, tuple)):
-        return _flow_list(mesh, v, features, t, n, times, method, tol, batch)
-    fields, features, batched = _check_one_mesh(mesh, v, features)
-    sample_times = time_grid.sample_times(mesh, t, n, times)
-    builder = CovariantDerivative.of(mesh)
-    operators = [builder(field, check=False) for field in fields]
-    outputs = _solve([(D, X) for D, X in zip(operators, features)], sample_times, method, tol, batch)
-    return torch.stack(outputs) if batched else outputs[0]
+        result, outputs, choices, pieces = _flow_list(mesh, v, features, t, n, times, method, tol, batch, scheme)
+    else:
+        positions = features is None
+        fields, features, batched = _check_one_mesh(mesh, v, features)
+        sample_times = time_grid.sample_times(mesh, t, n, times)
+        pieces = [(mesh, field, X, positions) for field, X in zip(fields, features)]
+        outputs, choices = _solve_schemes(pieces, sample_times, method, tol, batch, scheme)
+        result = torch.stack(outputs) if batched else outputs[0]
+    if not return_info:
+        return result
+    amplification = [_amplification(X, out) for (_, _, X, _), out in zip(pieces, outputs)]
+    return result, FlowInfo(choices, amplification)
 
 
-def _flow_list(meshes, fields, features, t, n, times, method, tol, batch):
+def _amplification(features, output):
+    largest = float(features.detach().abs().max())
+    return float(output.detach().abs().max()) / largest if largest > 0 else 1.0
+
+
+def _flow_list(meshes, fields, features, t, n, times, method, tol, batch, scheme):
+    """(per-mesh results, the flat outputs, their SchemeChoices, the flat pieces)."""
     if len(meshes) == 0:
         raise ValueError("mesh is an empty list: give at least one mesh")
     if not isinstance(fields, (list, tuple)) or len(fields) != len(meshes):
@@ -126,22 +182,73 @@ def _flow_list(meshes, fields, features, t, n, times, method, tol, batch):
         raise ValueError(f"with a list of {len(meshes)} meshes, features must be None or a list of as many tensors")
     problems, grids, batched = [], [], []
     for mesh, v, feature in zip(meshes, fields, features):
-        stack, feature, was_batched = _check_one_mesh(mesh, v, feature)
+        stack, stacked_features, was_batched = _check_one_mesh(mesh, v, feature)
         grids.append(time_grid.sample_times(mesh, t, n, times))
-        builder = CovariantDerivative.of(mesh)
-        problems.append([(builder(field, check=False), X) for field, X in zip(stack, feature)])
+        problems.append([(mesh, field, X, feature is None) for field, X in zip(stack, stacked_features)])
         batched.append(was_batched)
     shared = all(g.shape == grids[0].shape and g.dtype == grids[0].dtype and bool((g == grids[0]).all()) for g in grids)
-    channels = {X.shape[-1] for pieces in problems for _, X in pieces}
+    channels = {X.shape[-1] for pieces in problems for _, _, X, _ in pieces}
+    flat_pieces = [piece for pieces in problems for piece in pieces]
     if shared and len(channels) == 1:
-        flat = _solve([piece for pieces in problems for piece in pieces], grids[0], method, tol, batch)
-        per_mesh, start = [], 0
-        for pieces in problems:
-            per_mesh.append(flat[start : start + len(pieces)])
-            start += len(pieces)
+        flat, choices = _solve_schemes(flat_pieces, grids[0], method, tol, batch, scheme, stacklevel=4)
     else:
-        per_mesh = [_solve(pieces, grid, method, tol, batch) for pieces, grid in zip(problems, grids)]
-    return [torch.stack(outs) if was_batched else outs[0] for outs, was_batched in zip(per_mesh, batched)]
+        flat, choices = [], []
+        for pieces, grid in zip(problems, grids):
+            outs, mesh_choices = _solve_schemes(pieces, grid, method, tol, batch, scheme, stacklevel=4)
+            flat += outs
+            choices += mesh_choices
+    per_mesh, start = [], 0
+    for pieces in problems:
+        per_mesh.append(flat[start : start + len(pieces)])
+        start += len(pieces)
+    result = [torch.stack(outs) if was_batched else outs[0] for outs, was_batched in zip(per_mesh, batched)]
+    return result, flat, choices, flat_pieces
+
+
+def _solve_schemes(pieces, times, method, tol, batch, scheme, stacklevel=3):
+    """Outputs (n, |V_b|, C) of the pieces (mesh, v, features, whether the features are the
+    positions) under ``scheme``, and a SchemeChoice for each."""
+    if scheme == "stable":
+        return _solve_stable(pieces, times, method, tol, batch), [SchemeChoice("stable", "asked for")] * len(pieces)
+    operators = [CovariantDerivative.of(mesh)(v, check=False) for mesh, v, _, _ in pieces]
+
+    def solve():
+        return _solve([(D, X) for D, (_, _, X, _) in zip(operators, pieces)], times, method, tol, batch)
+
+    if scheme == "thesis":
+        return solve(), [SchemeChoice("thesis", "asked for")] * len(pieces)
+    outputs, held = thesis_attempt(solve)
+    choices, redo = [], []
+    for index, ((mesh, _, X, positions), out) in enumerate(zip(pieces, outputs)):
+        # Positions get the bounding box's diagonal as every axis's extent, as in flowlines.
+        extent = mesh.bbox_diagonal if positions else None
+        widened = "by 10 % of the bounding box's diagonal" if positions else "by twice the range"
+        failed = range_certificate(X, out, default_tol(X.dtype, tol), extent=extent)
+        count = int(failed.sum())
+        if count:
+            first = torch.nonzero(failed).flatten()[:5].tolist()
+            choices.append(SchemeChoice("stable", f"{count} of {mesh.n_vertices} rows of the thesis's output left "
+                                        f"their features' range widened {widened} (first rows {first})", failed))
+            redo.append(index)
+        else:
+            choices.append(SchemeChoice("thesis", "every row of the thesis's output stayed within its features' range "
+                                        f"widened {widened}", failed))
+    release_warnings(held, replaced=bool(redo))
+    if redo:
+        warnings.warn(f"scheme='auto' ran the stable derivation for {len(redo)} of {len(pieces)} fields: "
+                      f"{choices[redo[0]].reason}. Pass return_info=True to see each field's scheme.",
+                      SchemeWarning, stacklevel=stacklevel)
+        for index, out in zip(redo, _solve_stable([pieces[i] for i in redo], times, method, tol, batch)):
+            outputs[index] = out
+    return outputs, choices
+
+
+def _solve_stable(pieces, times, method, tol, batch):
+    """exp(s S_v) · features for each piece; negative times through :func:`~torchflow.schemes.stable_flow`."""
+    if bool((times >= 0).all()):
+        operators = [StableDerivative.of(mesh)(v, check=False) for mesh, v, _, _ in pieces]
+        return _solve([(S, X) for S, (_, _, X, _) in zip(operators, pieces)], times, method, tol, batch)
+    return [stable_flow(mesh, v, X, times, check=False, method=method, tol=tol)[0] for mesh, v, X, _ in pieces]
 
 
 def _solve(pieces, times, method, tol, batch):

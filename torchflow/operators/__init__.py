@@ -3,11 +3,12 @@
 Sizes: grad 3|F|×|V| (face-major rows 3f + c), div |V|×3|F|, cotan_laplacian |V|×|V|,
 mass_matrix |V|×|V|, face_mass_matrix (G_F) 3|F|×3|F|, face_to_vertex (I_FV) |V|×|F|,
 face_dot ([v]•ᵀ) |F|×3|F|, face_scale ([v]•) 3|F|×|F|, rotation (J) 3|F|×3|F|,
-edge_operator (E) 3|F|×|V|, covariant_derivative (D_v) |V|×|V|.
+edge_operator (E) 3|F|×|V|, covariant_derivative (D_v) |V|×|V|, StableDerivative (S_v) |V|×|V|.
 """
 from ..sparse import csr_tensor
 from ..field_checks import NonTangentFieldWarning, check_tangent, tangent_defect
 from .derivation import CovariantDerivative, covariant_derivative
+from .stable_derivation import StableDerivative
 from .averaging import face_to_vertex
 from .cross_products import cross_product_matrices, rotation
 from .divergence import div
@@ -20,6 +21,7 @@ from .mass import face_mass_matrix, mass_matrix
 __all__ = [
     "CovariantDerivative",
     "NonTangentFieldWarning",
+    "StableDerivative",
     "check_tangent",
     "corner_cotangents",
     "cotan_laplacian",
