@@ -51,3 +51,22 @@ def test_bench_scale_kept_memory_variant(tmp_path):
                                      "--memory", "default", "kept", "--out", str(tmp_path)])
     assert [row["memory"] for row in rows] == ["default", "kept"]
     assert "| 642 | subdivision | kept |" in (tmp_path / "bench_scale.md").read_text()
+
+
+def test_bench_learning_quick(tmp_path):
+    results = load("bench_learning").main(["--quick", "--out", str(tmp_path)])
+    assert (tmp_path / "bench_learning.md").stat().st_size > 0
+    errors, _ = results["thesis"]
+    trained, scheme = errors["icosphere 642"]
+    assert scheme == "thesis" and trained < 0.9  # three steps already beat not moving
+    assert abs(results["diffusion"][0]["icosphere 642"][0] - 1) < 0.05  # diffusion cannot transport
+
+
+def test_bench_schemes_on_two_meshes():
+    from helpers import shared_mesh_path
+
+    shared_mesh_path("cow.obj")
+    rows = load("bench_schemes").main(["--meshes", "cow.obj", "bunny.obj", "--repeats", "1"])
+    assert rows["cow.obj"]["thesis"]["outside"] > 0 and rows["cow.obj"]["auto"]["ran"] == "stable"
+    assert rows["cow.obj"]["stable"]["outside"] == 0 and rows["cow.obj"]["auto"]["outside"] == 0
+    assert rows["bunny.obj"]["auto"]["ran"] == "thesis"

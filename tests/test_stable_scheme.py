@@ -320,3 +320,14 @@ def test_command_line_says_which_scheme_ran(capsys, scheme):
     ran = "thesis" if scheme == "thesis" else "stable"
     assert status == 0 and f"scheme: {ran} (" in out
     assert ("escaped flowlines: 0" in out) == (scheme != "thesis")
+
+
+def test_flow_module_passes_scheme_and_info():
+    mesh = load_quietly("cow.obj")
+    v = rotation_field(mesh, [0.0, 0.0, 1.0])
+    layer = tf.nn.Flow(mesh, 0.4 * mesh.characteristic_length, 5, scheme="stable", return_info=True)
+    out, info = layer(v)
+    assert info.schemes[0].scheme == "stable" and "scheme='stable'" in repr(layer)
+    assert int(outside_box(mesh, out).sum()) == 0
+    with pytest.raises(ValueError, match="scheme must be one of"):
+        tf.nn.Flow(mesh, 0.1, scheme="monotone")

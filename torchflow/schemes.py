@@ -122,8 +122,10 @@ def range_certificate(features, samples, tol, *, extent=None):
     else:
         slack = torch.full_like(low, RANGE_MARGIN * float(extent))
     slack = slack + tol * torch.maximum(low.abs(), high.abs())
-    inside = (samples >= low - slack) & (samples <= high + slack)
-    return ~inside.all(2).all(0)
+    # Each row's extremes over the samples (slab by slab, contiguous), then (|V|, C) tests;
+    # NaN propagates through amin/amax and fails the test, written as not-inside.
+    inside = (samples.amin(0) >= low - slack) & (samples.amax(0) <= high + slack)
+    return ~inside.all(1)
 
 
 def stable_flow(mesh, v, features, times, *, flowlines=False, check=True, strict=False, **expm_options):

@@ -8,6 +8,7 @@
   (one mesh's parameters) and :class:`MLPField` (one network for many meshes).
 """
 from . import functional
+from .functional import FlowInfo
 from .modules import FaceField, Flow, MLPField, PotentialField, SpectralField
 
-__all__ = ["FaceField", "Flow", "MLPField", "PotentialField", "SpectralField", "functional"]
+__all__ = ["FaceField", "Flow", "FlowInfo", "MLPField", "PotentialField", "SpectralField", "functional"]

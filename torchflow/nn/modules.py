@@ -23,6 +23,7 @@ from ..fields.ops import face_gradient, mean_norm, tangential
 from ..fields.spectral import combine_eigenfunction_gradients, eigenfunction_gradients
 from ..mesh import TriMesh
 from ..operators import hat_gradients
+from ..schemes import check_scheme
 from . import functional
 
 
@@ -90,7 +91,12 @@ class Flow(_MeshModule):
         Samples, default round(300 |t| / r_M) (per mesh for a mesh-free layer), at least 2.
     times : 1-D sequence, optional
         Explicit times instead of t and n.
-    method, tol, batch : passed to :func:`torchflow.nn.functional.flow`.
+    method, tol, batch, scheme : passed to :func:`torchflow.nn.functional.flow` (``scheme``
+        default ``"auto"``: the thesis's D_v where its output stays bounded, the monotone S_v
+        otherwise).
+    return_info : bool
+        ``forward`` also returns a :class:`~torchflow.nn.functional.FlowInfo` (the scheme each
+        field ran, and why; the amplification max|out| / max|features|).
 
     Shapes
     ------
@@ -98,12 +104,14 @@ class Flow(_MeshModule):
         v : (|F|, 3) or (B, |F|, 3)
         features : (|V|, C) or (B, |V|, C), default the vertex positions (C = 3, i.e.
             the flowlines from every vertex)
-        returns (n, |V|, C), or (B, n, |V|, C) for a batch; lists for a list of meshes.
+        returns (n, |V|, C), or (B, n, |V|, C) for a batch; lists for a list of meshes;
+            with ``return_info=True`` a pair (that, FlowInfo).
 
     Gradients flow to v (and through it to whatever produced it) and to the features.
     """
 
-    def __init__(self, mesh=None, t=None, n=None, *, times=None, method="krylov", tol=None, batch="auto"):
+    def __init__(self, mesh=None, t=None, n=None, *, times=None, method="krylov", tol=None, batch="auto",
+                 scheme="auto", return_info=False):
         if mesh is not None and not isinstance(mesh, TriMesh):
             raise TypeError(
                 f"mesh must be a torchflow.TriMesh or None, got {type(mesh).__name__}; "
@@ -111,6 +119,7 @@ class Flow(_MeshModule):
             )
         if batch not in functional.BATCH_MODES:
             raise ValueError(f"batch must be one of {functional.BATCH_MODES}, got {batch!r}")
+        check_scheme(scheme)
         t, n, times = time_grid.check_grid(t, n, times)
         if mesh is not None:
             _MeshModule.__init__(self, mesh)
@@ -124,6 +133,7 @@ class Flow(_MeshModule):
             self.register_buffer("times", times)
         self.t, self.n = t, n
         self.method, self.tol, self.batch = method, tol, batch
+        self.scheme, self.return_info = scheme, return_info
 
     def forward(self, *args, **kwargs):
         if self.vertices is not None:
@@ -132,14 +142,15 @@ class Flow(_MeshModule):
 
     def _forward(self, mesh, v, features=None):
         grid = {"times": self.times} if self.times is not None else {"t": self.t, "n": self.n}
-        return functional.flow(mesh, v, features, method=self.method, tol=self.tol, batch=self.batch, **grid)
+        return functional.flow(mesh, v, features, method=self.method, tol=self.tol, batch=self.batch,
+                               scheme=self.scheme, return_info=self.return_info, **grid)
 
     def extra_repr(self):
         if self.vertices is None:
             where = "mesh-free, " + (f"t={self.t}, n={self.n}" if self.times is None else f"n_times={self.times.shape[0]}")
         else:
             where = f"n_vertices={self.vertices.shape[0]}, n_times={self.times.shape[0]}"
-        return f"{where}, method={self.method!r}, batch={self.batch!r}"
+        return f"{where}, method={self.method!r}, batch={self.batch!r}, scheme={self.scheme!r}"
 
 
 class FaceField(_MeshModule):
