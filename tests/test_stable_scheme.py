@@ -331,3 +331,10 @@ def test_flow_module_passes_scheme_and_info():
     assert int(outside_box(mesh, out).sum()) == 0
     with pytest.raises(ValueError, match="scheme must be one of"):
         tf.nn.Flow(mesh, 0.1, scheme="monotone")
+
+
+def test_an_operator_with_the_stable_scheme_is_refused():
+    mesh = meshes.icosphere(1)
+    v = rotation_field(mesh, [0.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="operator builds the thesis's D_v"):
+        tf.flowlines(mesh, v, 0.1, scheme="stable", operator=tf.CovariantDerivative(mesh))

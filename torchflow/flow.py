@@ -245,11 +245,14 @@ def flowlines(
     elif sample_dtype is not None and out.dtype != sample_dtype:
         raise TypeError(f"out has dtype {out.dtype} but sample_dtype is {sample_dtype}; give one of them")
     check_scheme(scheme)
+    if operator is not None and scheme == "stable":
+        raise ValueError("operator builds the thesis's D_v, which scheme='stable' does not use: leave it out")
     solve_options = dict(method=method, tol=tol, out=out, **options)
     choice = SchemeChoice("stable", "asked for")
     if scheme != "stable":
         build = CovariantDerivative.of(mesh) if operator is None else operator
         D = build(v, strict=strict)
+
         def solve():
             return expm_multiply(D, mesh.vertices, sample_times, return_info=True, **solve_options)
 
