@@ -134,9 +134,13 @@ def test_stable_flowlines_stay_in_the_box_on_jittered_spheres(seed, fraction):
 @pytest.mark.parametrize("name", ALL_SHARED or ["bunny.obj"])
 def test_stable_flowlines_stay_in_the_box_on_every_shared_mesh(name):
     mesh = load_quietly(name)
-    axis = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
-    v = rotation_field(mesh, axis)
-    for t in (0.4, 1.0):
+    generator = torch.Generator().manual_seed(len(name))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        lb = fields.random_lb_field(mesh, k=10, seed=len(name))
+    cases = [(rotation_field(mesh, [0.0, 0.0, 1.0]), 0.4), (rotation_field(mesh, torch.randn(3, generator=generator,
+             dtype=torch.float64)), 1.0), (lb, 1.0)]
+    for v, t in cases:
         lines = tf.flowlines(mesh, v, t * mesh.characteristic_length, 7, scheme="stable")
         assert int(outside_box(mesh, lines.points).sum()) == 0
         # The drift removed is at most NORMAL_DRIFT_LIMIT · t · max|v| from the convex combination.
