@@ -342,3 +342,55 @@ def test_an_operator_with_the_stable_scheme_is_refused():
     v = rotation_field(mesh, [0.0, 0.0, 1.0])
     with pytest.raises(ValueError, match="operator builds the thesis's D_v"):
         tf.flowlines(mesh, v, 0.1, scheme="stable", operator=tf.CovariantDerivative(mesh))
+
+
+def test_stable_rows_do_not_jump_under_rounding_on_a_straight_boundary():
+    mesh = meshes.grid(12, 12)
+    v = fields.normalize(mesh, fields.project(mesh, torch.tensor([1.0, 0.3, 0.0], dtype=torch.float64)
+                                              .expand(mesh.n_faces, 3).clone()))[0]
+    noise = torch.randn(mesh.vertices.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    noise[:, 2] = 0
+    moved = tf.TriMesh(mesh.vertices + 1e-12 * noise, mesh.faces)
+    before = StableDerivative(mesh)(v).to_dense()
+    after = StableDerivative(moved)(v).to_dense()
+    assert float((before - after).abs().max()) <= 1e-6 * float(before.abs().max())
+
+
+@pytest.mark.parametrize("short_edge", [False, True])
+def test_stable_vertex_gradients_match_finite_differences_on_open_meshes(short_edge):
+    """On an open cylinder, and on a grid with one edge a tenth of the others (its row at the
+    rate limit, whose mean edge length must carry the positions' gradient too)."""
+    if short_edge:
+        grid = meshes.grid(6, 6)
+        vertices = grid.vertices.clone()
+        vertices[14] += 0.9 * (vertices[15] - vertices[14])
+        mesh = tf.TriMesh(vertices, grid.faces)
+        direction = torch.tensor([1.0, 0.2, 0.0], dtype=torch.float64).expand(mesh.n_faces, 3)
+        v = fields.normalize(mesh, fields.project(mesh, direction.clone()))[0]
+    else:
+        mesh = meshes.cylinder(sections=12, capped=False)
+        v = rotation_field(mesh, [0.3, 0.2, 1.0])
+    assert not mesh.is_closed
+    build = StableDerivative(mesh)
+    torch.autograd.gradcheck(lambda x: build(v.detach(), vertices=x, check=False).values(),
+                             (mesh.vertices.clone().requires_grad_(True),))
+
+
+def test_scheme_warning_shows_once_per_place_under_the_default_filters():
+    mesh = load_quietly("cow.obj")
+    v = rotation_field(mesh, [0.0, 0.0, 1.0])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.resetwarnings()
+        warnings.simplefilter("default")
+        for _ in range(3):
+            tf.flowlines(mesh, v, 0.4 * mesh.characteristic_length, 5)
+    assert sum(issubclass(w.category, SchemeWarning) for w in caught) == 1
+
+
+def test_stable_flow_checks_out_and_times():
+    mesh = meshes.icosphere(1)
+    v = rotation_field(mesh, [0.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="out must have the result's shape"):
+        tf.flowlines(mesh, v, 0.2, 5, scheme="stable", out=torch.empty(4, mesh.n_vertices, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="strictly monotone"):
+        stable_flow(mesh, v, mesh.vertices, torch.tensor([0.1, -0.1, 0.05], dtype=torch.float64))

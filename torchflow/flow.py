@@ -31,9 +31,7 @@ from .expm import default_tol, expm_multiply
 from .expm.memory import check_solve_memory
 from . import time_grid
 from .operators import CovariantDerivative
-from .schemes import (
-    SchemeChoice, SchemeWarning, check_scheme, range_certificate, release_warnings, stable_flow, thesis_attempt
-)
+from .schemes import SchemeChoice, SchemeWarning, check_scheme, range_certificate, stable_flow
 
 
 #: Samples × coordinates per block of the escape check: 2 MB of float64, L3-sized (at 163842
@@ -252,11 +250,7 @@ def flowlines(
     if scheme != "stable":
         build = CovariantDerivative.of(mesh) if operator is None else operator
         D = build(v, strict=strict)
-
-        def solve():
-            return expm_multiply(D, mesh.vertices, sample_times, return_info=True, **solve_options)
-
-        (points, info), held = thesis_attempt(solve) if scheme == "auto" else (solve(), [])
+        points, info = expm_multiply(D, mesh.vertices, sample_times, return_info=True, **solve_options)
         escaped = escape_mask(mesh, v, points, sample_times, factor=escape_factor)
         choice = SchemeChoice("thesis", "asked for")
         if scheme == "auto":
@@ -273,7 +267,6 @@ def flowlines(
             else:
                 choice = SchemeChoice("thesis", "every thesis flowline stayed within the bounding box widened by 10 % "
                                       "and the speed bound", failed)
-            release_warnings(held, replaced=choice.scheme == "stable")
     if choice.scheme == "stable":
         points, info = stable_flow(mesh, v, mesh.vertices, sample_times, flowlines=True, strict=strict,
                                    check=scheme == "stable", **solve_options)

@@ -13,13 +13,13 @@
 
 ``docs/STABLE.md`` gives the arguments and ``benchmarks/RESULTS.md`` the measured accuracy.
 """
-import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional
 
 import torch
 
-from .expm import ExpmOverflowWarning, expm_multiply
+from .expm import expm_multiply
+from .expm.problem import check_out
 from .operators import CovariantDerivative
 from .operators.stable_derivation import StableDerivative, safe_norm, vertex_normals
 from .sparse import csr_tensor
@@ -61,7 +61,7 @@ class SchemeChoice:
 
     scheme: str
     reason: str
-    escaped: Optional[torch.Tensor] = None
+    escaped: Optional[torch.Tensor] = field(default=None, repr=False)
 
 
 def check_scheme(scheme):
@@ -76,26 +76,6 @@ def derivative_builder(mesh, scheme):
     if scheme == "stable":
         return StableDerivative.of(mesh)
     raise ValueError(f"no single derivation for scheme {scheme!r}: use 'thesis' or 'stable'")
-
-
-def thesis_attempt(solve):
-    """``solve()`` with the warnings it raises held back: (its result, the held warnings).
-
-    ``scheme="auto"`` tries the thesis's flow first; an overflow warning from an attempt that
-    is then replaced would only mislead. :func:`release_warnings` re-issues what still applies.
-    """
-    with warnings.catch_warnings(record=True) as held:
-        warnings.simplefilter("always")
-        result = solve()
-    return result, held
-
-
-def release_warnings(held, *, replaced):
-    """Re-issue held warnings; those about the overflow of a ``replaced`` flow are dropped."""
-    for caught in held:
-        if replaced and issubclass(caught.category, ExpmOverflowWarning):
-            continue
-        warnings.warn_explicit(caught.message, caught.category, caught.filename, caught.lineno)
 
 
 def range_certificate(features, samples, tol, *, extent=None):
@@ -148,11 +128,14 @@ def stable_flow(mesh, v, features, times, *, flowlines=False, check=True, strict
     samples : (n, |V|, C) tensor
     info : the :class:`~torchflow.expm.ExpmInfo` of the last solve
     """
+    steps = times[1:] - times[:-1]
+    if not (bool((steps > 0).all()) or bool((steps < 0).all())):
+        raise ValueError("times must be strictly monotone (increasing or decreasing, no repeated times)")
+    out = expm_options.pop("out", None)
+    check_out(out, features, times.shape[0], False)
     build = StableDerivative.of(mesh)
     forward = times >= 0
-    parts = [(forward, 1.0)] if bool(forward.all()) else [(~forward, -1.0)] if not bool(forward.any()) else [
-        (forward, 1.0), (~forward, -1.0)]
-    out = expm_options.pop("out", None)
+    parts = [(chosen, sign) for chosen, sign in ((forward, 1.0), (~forward, -1.0)) if bool(chosen.any())]
     samples, info = None, None
     for chosen, sign in parts:
         S = build(v if sign > 0 else -v, check=check, strict=strict)

@@ -18,10 +18,28 @@ def _without_csr_notice():
         yield
 
 
+_notice_raised = False
+
+
+def _without_first_notice(make):
+    """``make()``, silencing torch's CSR beta notice on the first call only.
+
+    torch raises the notice once per process, and entering ``warnings.catch_warnings`` resets
+    Python's record of the warnings already shown: on every call it would make the host's
+    once-per-place warnings (and torchflow's) repeat.
+    """
+    global _notice_raised
+    if _notice_raised:
+        return make()
+    with _without_csr_notice():
+        result = make()
+    _notice_raised = True
+    return result
+
+
 def unchecked_csr(crow, col, values, shape):
     """``torch.sparse_csr_tensor`` of a pattern known to be valid: no invariant checks, no beta notice."""
-    with _without_csr_notice():
-        return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
+    return _without_first_notice(lambda: torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False))
 
 
 def mm_into(matrix, X, out):
@@ -40,8 +58,7 @@ def mm_into(matrix, X, out):
 
 def coo_to_csr(matrix):
     """A sparse COO tensor as CSR (duplicates summed)."""
-    with _without_csr_notice():
-        return matrix.coalesce().to_sparse_csr()
+    return _without_first_notice(lambda: matrix.coalesce().to_sparse_csr())
 
 
 class _CSRFromValues(torch.autograd.Function):

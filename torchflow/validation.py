@@ -338,8 +338,8 @@ def _fold_caution(pairs: torch.Tensor, cosines: torch.Tensor, fold_cos: float) -
     examples = [f"faces {a} & {b} (cos {c:.3f})" for (a, b), c in zip(pairs[:_LISTED].tolist(), cosines[:_LISTED].tolist())]
     return (
         f"{_plural(len(pairs), 'fold-over')} (neighbouring faces with normal cosine < {fold_cos}): first "
-        f"{_listing(examples, len(pairs))} — the surface doubles back there, which makes "
-        "the thesis's flow blow up (scheme='auto' then runs the stable one)"
+        f"{_listing(examples, len(pairs))} — the surface doubles back there, which can make "
+        "the thesis's flow blow up (scheme='auto' checks for that)"
     )
 
 

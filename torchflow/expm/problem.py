@@ -157,7 +157,7 @@ def _sweeps(times):
     return sweeps, [i for i, x in enumerate(times) if x == 0]
 
 
-def _check_out(out, B, n_times, scalar_time):
+def check_out(out, B, n_times, scalar_time):
     """``out`` must be a contiguous tensor of the result's shape, on B's device, of a float dtype no wider than B's."""
     if out is None:
         return None
@@ -207,7 +207,7 @@ def make_problem(A, B, t, out=None):
     _check_finite("A", operator.values())
     _check_finite("B", B)
     times, scalar = _time_grid(t, B.dtype, B.device)
-    out = _check_out(out, B, len(times), scalar)
+    out = check_out(out, B, len(times), scalar)
     sweeps, zero_indices = _sweeps(times)
     vector_B = B.ndim == 1
     matrix_B = B.unsqueeze(1) if vector_B else B

@@ -33,9 +33,7 @@ from .. import time_grid
 from ..expm import default_tol, expm_multiply
 from ..mesh import TriMesh
 from ..operators import CovariantDerivative, StableDerivative, csr_tensor
-from ..schemes import (
-    SchemeChoice, SchemeWarning, check_scheme, range_certificate, release_warnings, stable_flow, thesis_attempt
-)
+from ..schemes import SchemeChoice, SchemeWarning, check_scheme, range_certificate, stable_flow
 
 BATCH_MODES = ("auto", "block", "loop")
 
@@ -211,13 +209,9 @@ def _solve_schemes(pieces, times, method, tol, batch, scheme, stacklevel=3):
     if scheme == "stable":
         return _solve_stable(pieces, times, method, tol, batch), [SchemeChoice("stable", "asked for")] * len(pieces)
     operators = [CovariantDerivative.of(mesh)(v, check=False) for mesh, v, _, _ in pieces]
-
-    def solve():
-        return _solve([(D, X) for D, (_, _, X, _) in zip(operators, pieces)], times, method, tol, batch)
-
+    outputs = _solve([(D, X) for D, (_, _, X, _) in zip(operators, pieces)], times, method, tol, batch)
     if scheme == "thesis":
-        return solve(), [SchemeChoice("thesis", "asked for")] * len(pieces)
-    outputs, held = thesis_attempt(solve)
+        return outputs, [SchemeChoice("thesis", "asked for")] * len(pieces)
     choices, redo = [], []
     for index, ((mesh, _, X, positions), out) in enumerate(zip(pieces, outputs)):
         # Positions get the bounding box's diagonal as every axis's extent, as in flowlines.
@@ -233,10 +227,10 @@ def _solve_schemes(pieces, times, method, tol, batch, scheme, stacklevel=3):
         else:
             choices.append(SchemeChoice("thesis", "every row of the thesis's output stayed within its features' range "
                                         f"widened {widened}", failed))
-    release_warnings(held, replaced=bool(redo))
     if redo:
-        warnings.warn(f"scheme='auto' ran the stable derivation for {len(redo)} of {len(pieces)} fields: "
-                      f"{choices[redo[0]].reason}. Pass return_info=True to see each field's scheme.",
+        which = f" (fields {redo[:5]}); field {redo[0]}:" if len(pieces) > 1 else ":"
+        warnings.warn(f"scheme='auto' ran the stable derivation for {len(redo)} of {len(pieces)} fields{which} "
+                      f"{choices[redo[0]].reason}. FlowInfo.schemes (return_info=True) has each field's scheme.",
                       SchemeWarning, stacklevel=stacklevel)
         for index, out in zip(redo, _solve_stable([pieces[i] for i in redo], times, method, tol, batch)):
             outputs[index] = out

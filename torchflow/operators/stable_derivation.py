@@ -18,10 +18,10 @@ The rule per vertex p (the wedge rule of :mod:`torchflow.tracer`, on the 1-ring)
    its tangent part u_p − ⟨u_p, n_p⟩ n_p, n_p the area-weighted vertex normal;
 2. the 1-ring edges e_q = x_q − x_p projected onto p's tangent plane, at angles θ_q from u_p;
 3. the closest edge on either side of u_p, L (smallest θ ≥ 0) and R (largest θ ≤ 0): when
-   they span less than π, the unique α, γ ≥ 0 with α P e_L + γ P e_R = P u_p are row p's
+   they span less than π − :data:`WEDGE_MARGIN`, the unique α, γ ≥ 0 with α P e_L + γ P e_R = P u_p are row p's
    entries (columns L and R), so S_v X reproduces the tangent velocity at p exactly;
-4. otherwise (a boundary vertex whose field points off the surface, or a gap of π or more
-   in the projected ring) the nearer of L and R within 90° of u_p carries u_p's component
+4. otherwise (a boundary vertex whose field points off the surface, or a gap of nearly π or
+   more in the projected ring) the nearer of L and R within 90° of u_p carries u_p's component
    along it, and a vertex with neither, or with a vanishing tangent velocity, stays put;
 5. a row whose rates sum to more than :data:`RATE_LIMIT` · |u_p| / ℓ_p (a wedge with an edge
    much shorter than the mean edge length ℓ_p at p, as on slivers) is scaled down to that
@@ -47,6 +47,11 @@ from .derivation import CovariantDerivative
 #: A row's total rate Σ_q (S_v)_pq is at most RATE_LIMIT · |u_p| / ℓ_p (ℓ_p the mean edge length
 #: at p): the rate of a wedge whose edges are a quarter of the mean edge length.
 RATE_LIMIT = 4.0
+
+#: A wedge spans at most π − WEDGE_MARGIN (radians). Near π its two edges are nearly opposite
+#: and the rates that reproduce u_p grow like 1 / sin(gap); exactly π is common (a straight
+#: boundary, a flat mesh), where rounding would flip the row between two rules.
+WEDGE_MARGIN = 0.1
 
 
 class StableDerivative:
@@ -86,10 +91,14 @@ class StableDerivative:
         return self.col_indices.shape[0]
 
     def _geometry(self, vertices):
-        """(edges (nnz, 3), vertex normals (|V|, 3), I_FV weights (|F|, 3)) at these positions."""
+        """(edges (nnz, 3), vertex normals (|V|, 3), I_FV weights (|F|, 3), mean edge lengths (|V|,))
+        at these positions, differentiable in them."""
         mesh = self.mesh if vertices is self.mesh.vertices else self.mesh.with_vertices(vertices)
         edges = gather_rows(vertices, self.columns) - gather_rows(vertices, self.rows)
-        return edges, vertex_normals(mesh), face_to_vertex_weights(mesh)
+        # The diagonal's zero edge adds nothing to the sum and is left out of the count.
+        lengths = torch.segment_reduce(safe_norm(edges) * ~self.is_diagonal, "sum", offsets=self.crow_indices)
+        counts = torch.segment_reduce((~self.is_diagonal).to(edges.dtype), "sum", offsets=self.crow_indices)
+        return edges, vertex_normals(mesh), face_to_vertex_weights(mesh), lengths / counts.clamp_min(1)
 
     def __call__(self, v, *, vertices=None, strict=False, check=True):
         """S_v as a ``torch.sparse_csr`` tensor of shape (|V|, |V|).
@@ -111,14 +120,15 @@ class StableDerivative:
             mesh = self.mesh if vertices is None else self.mesh.with_vertices(vertices)
             check_tangent(mesh, v, strict=strict, finite=True)
         if vertices is not None:
-            edges, normals, weights = self._geometry(vertices)
+            geometry = self._geometry(vertices)
         elif self._cached_geometry is not None:
-            edges, normals, weights = self._cached_geometry
+            geometry = self._cached_geometry
         else:
-            edges, normals, weights = self._geometry(self.mesh.vertices)
+            geometry = self._geometry(self.mesh.vertices)
+        edges, normals, weights, local_lengths = geometry
         velocity = vertex_velocity(self.mesh.faces, weights, v, self.mesh.n_vertices)
         off_diagonal = wedge_coefficients(
-            edges, normals, velocity, self.mesh.local_edge_lengths, self.rows, self.is_diagonal, self.crow_indices
+            edges, normals, velocity, local_lengths, self.rows, self.is_diagonal, self.crow_indices
         )
         row_sums = torch.segment_reduce(off_diagonal, "sum", offsets=self.crow_indices)
         slots = self.diagonal_slots
@@ -181,7 +191,7 @@ def wedge_coefficients(edges, normals, velocity, local_lengths, rows, is_diagona
         # such a row has no off-diagonal entry to select anyway.
         is_left = ~is_diagonal & (angle == gather_rows(left_angle, rows))
         is_right = ~is_diagonal & (angle == gather_rows(right_angle, rows))
-        wedge = (left_angle - right_angle < torch.pi) & (left_angle > 0) & (right_angle < 0)
+        wedge = (left_angle - right_angle < torch.pi - WEDGE_MARGIN) & (left_angle > 0) & (right_angle < 0)
         aligned = left_angle == 0
         # Without a wedge around u_p: the nearer side within 90°, carrying u_p's component along it.
         nearer_left = left_angle <= -right_angle
