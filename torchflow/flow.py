@@ -213,7 +213,8 @@ def flowlines(
     out : (n, |V|, 3) tensor, optional
         Where to write the samples (reused across calls, e.g. at millions of vertices,
         where the samples are the largest array: 1.9 GB for 30 samples of 2.6M vertices
-        in float64). Of the mesh's dtype or float32, contiguous, on the mesh's device.
+        in float64). Of the mesh's dtype or float32, contiguous, on the mesh's device. The
+        stable scheme's flowlines are solved in a buffer of their own and copied into it.
     sample_dtype : torch.dtype, optional
         float32 samples of a float64 solve (half the memory; each sample rounded once).
         Default: the mesh's dtype, or ``out``'s.
