@@ -187,25 +187,26 @@ def wedge_coefficients(edges, normals, velocity, local_lengths, rows, is_diagona
         right_angle = torch.segment_reduce(
             torch.where((angle <= 0) & ~is_diagonal, angle, -infinity), "max", offsets=crow_indices
         )
-        # Rows of isolated vertices reduce over nothing: segment_reduce gives 0 there, and
-        # such a row has no off-diagonal entry to select anyway.
-        is_left = ~is_diagonal & (angle == gather_rows(left_angle, rows))
-        is_right = ~is_diagonal & (angle == gather_rows(right_angle, rows))
+        # Each side's entry by its position in the pattern (-1 where the side is empty; rows of
+        # isolated vertices reduce over nothing to 0, and their zero velocity selects nothing).
+        position = torch.arange(angle.shape[0], device=angle.device, dtype=torch.float64)
+        no_entry = torch.tensor(-1.0, dtype=torch.float64, device=angle.device)
+
+        def entry_at(side_angle):
+            chosen = ~is_diagonal & (angle == gather_rows(side_angle, rows))
+            index = torch.segment_reduce(torch.where(chosen, position, no_entry), "max", offsets=crow_indices)
+            return index.clamp_min(0).long()
+
+        left, right = entry_at(left_angle), entry_at(right_angle)
         wedge = (left_angle - right_angle < torch.pi - WEDGE_MARGIN) & (left_angle > 0) & (right_angle < 0)
         aligned = left_angle == 0
         # Without a wedge around u_p: the nearer side within 90°, carrying u_p's component along it.
         nearer_left = left_angle <= -right_angle
         projected = ~wedge & ~aligned & torch.where(nearer_left, left_angle, -right_angle).lt(torch.pi / 2)
         use_left = moving & (aligned | wedge | (projected & nearer_left))
-        use_right = moving & wedge | (moving & projected & ~nearer_left)
+        use_right = moving & (wedge | (projected & ~nearer_left))
 
-    def side_sum(values, chosen):
-        return torch.segment_reduce(values * chosen, "sum", offsets=crow_indices)
-
-    count_left = side_sum(torch.ones_like(x), is_left).clamp_min(1)
-    count_right = side_sum(torch.ones_like(x), is_right).clamp_min(1)
-    x_left, y_left = side_sum(x, is_left) / count_left, side_sum(y, is_left) / count_left
-    x_right, y_right = side_sum(x, is_right) / count_right, side_sum(y, is_right) / count_right
+    x_left, y_left, x_right, y_right = x[left], y[left], x[right], y[right]
     # α P e_L + γ P e_R = |P u| along: α y_L + γ y_R = 0 and α x_L + γ x_R = |P u|.
     determinant = x_right * y_left - x_left * y_right
     safe_determinant = torch.where(wedge, determinant, torch.ones_like(determinant))
@@ -222,6 +223,4 @@ def wedge_coefficients(edges, normals, velocity, local_lengths, rows, is_diagona
     # the flow slows there instead.
     limit = RATE_LIMIT * speed / local_lengths.clamp_min(tiny)
     scale = torch.clamp(limit / (alpha + gamma).clamp_min(tiny), max=1.0)
-    alpha = alpha * scale / count_left
-    gamma = gamma * scale / count_right
-    return gather_rows(alpha, rows) * is_left + gather_rows(gamma, rows) * is_right
+    return torch.zeros_like(x).index_add(0, left, alpha * scale).index_add(0, right, gamma * scale)
