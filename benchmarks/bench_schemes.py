@@ -22,9 +22,9 @@ sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).res
 import torchflow as tf  # noqa: E402
 
 from bench_learning import rotation_field  # noqa: E402
+from torchflow.schemes import SCHEMES  # noqa: E402
 from experiments.common import SHARED_MESHES, load_shared, median_time  # noqa: E402
 
-SCHEMES = ("thesis", "stable", "auto")
 
 
 def measure(mesh, repeats):

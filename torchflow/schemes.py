@@ -20,8 +20,7 @@ import torch
 
 from .expm import expm_multiply
 from .expm.problem import check_out
-from .operators import CovariantDerivative
-from .operators.stable_derivation import StableDerivative, safe_norm, vertex_normals
+from .operators.stable_derivation import StableDerivative, safe_norm
 from .sparse import csr_tensor
 
 SCHEMES = ("auto", "thesis", "stable")
@@ -67,15 +66,6 @@ class SchemeChoice:
 def check_scheme(scheme):
     if scheme not in SCHEMES:
         raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
-
-
-def derivative_builder(mesh, scheme):
-    """The mesh's cached builder of D_v (``"thesis"``) or S_v (``"stable"``)."""
-    if scheme == "thesis":
-        return CovariantDerivative.of(mesh)
-    if scheme == "stable":
-        return StableDerivative.of(mesh)
-    raise ValueError(f"no single derivation for scheme {scheme!r}: use 'thesis' or 'stable'")
 
 
 def range_certificate(features, samples, tol, *, extent=None):
@@ -141,7 +131,7 @@ def stable_flow(mesh, v, features, times, *, flowlines=False, check=True, strict
         S = build(v if sign > 0 else -v, check=check, strict=strict)
         part_times = times[chosen] * sign
         if flowlines:
-            augmented, start = with_normal_drift(S, mesh, features)
+            augmented, start = with_normal_drift(S, build.rows, build.geometry()[1], features)
             result, info = expm_multiply(augmented, start, part_times, return_info=True, **expm_options)
             result = result[:, : mesh.n_vertices]
         else:
@@ -176,11 +166,18 @@ def normal_drift(S, normals, positions):
     return torch.maximum(torch.minimum(along_normal, limit), -limit) * normals
 
 
-def with_normal_drift(S, mesh, positions):
+def with_normal_drift(S, rows, normals, positions):
     """The augmented system whose exponential gives exp(s S) X − ∫_0^s exp(r S) δ dr.
 
     A = [[S, −δ], [0, 0]] of size (|V| + 3)² and B = [[X], [I₃]]: exp(s A) B has the corrected
     samples in its first |V| rows (the φ₁ identity exp(sA) = [[exp(sS), s φ₁(sS)(−δ)], [0, I]]).
+
+    Parameters
+    ----------
+    S : (|V|, |V|) sparse CSR tensor, S_v
+    rows : (nnz,) long tensor, the row of each of S's stored entries
+    normals : (|V|, 3) tensor, unit vertex normals
+    positions : (|V|, 3) tensor, X
 
     Returns
     -------
@@ -188,14 +185,12 @@ def with_normal_drift(S, mesh, positions):
     B : (|V| + 3, 3) tensor
     """
     n = S.shape[0]
-    delta = normal_drift(S, vertex_normals(mesh), positions)
+    delta = normal_drift(S, normals, positions)
     crow, col, values = S.crow_indices(), S.col_indices(), S.values()
-    rows = torch.arange(n + 1, device=crow.device, dtype=crow.dtype)
+    row_ids = torch.arange(n + 1, device=crow.device, dtype=crow.dtype)
     # Each row keeps its entries and gains three, in columns n, n + 1, n + 2 (after all others).
-    new_crow = torch.cat([crow + 3 * rows, (crow[-1] + 3 * n).repeat(3)])
-    counts = (crow[1:] - crow[:-1]).long()
-    entry_rows = torch.repeat_interleave(torch.arange(n, device=crow.device), counts)
-    kept = torch.arange(values.shape[0], device=crow.device) + 3 * entry_rows
+    new_crow = torch.cat([crow + 3 * row_ids, (crow[-1] + 3 * n).repeat(3)])
+    kept = torch.arange(values.shape[0], device=crow.device) + 3 * rows
     added = (new_crow[1 : n + 1].long() - 3).unsqueeze(1) + torch.arange(3, device=crow.device)
     size = values.shape[0] + 3 * n
     new_col = torch.empty(size, dtype=col.dtype, device=col.device)

@@ -100,6 +100,15 @@ class StableDerivative:
         counts = torch.segment_reduce((~self.is_diagonal).to(edges.dtype), "sum", offsets=self.crow_indices)
         return edges, vertex_normals(mesh), face_to_vertex_weights(mesh), lengths / counts.clamp_min(1)
 
+    def geometry(self, vertices=None):
+        """(edges (nnz, 3), vertex normals (|V|, 3), I_FV weights (|F|, 3), mean edge lengths (|V|,)):
+        the cached ones, or those of ``vertices`` (or of positions that require grad)."""
+        if vertices is not None:
+            return self._geometry(vertices)
+        if self._cached_geometry is not None:
+            return self._cached_geometry
+        return self._geometry(self.mesh.vertices)
+
     def __call__(self, v, *, vertices=None, strict=False, check=True):
         """S_v as a ``torch.sparse_csr`` tensor of shape (|V|, |V|).
 
@@ -119,13 +128,7 @@ class StableDerivative:
             check_face_field(self.mesh, v, finite=False)
             mesh = self.mesh if vertices is None else self.mesh.with_vertices(vertices)
             check_tangent(mesh, v, strict=strict, finite=True)
-        if vertices is not None:
-            geometry = self._geometry(vertices)
-        elif self._cached_geometry is not None:
-            geometry = self._cached_geometry
-        else:
-            geometry = self._geometry(self.mesh.vertices)
-        edges, normals, weights, local_lengths = geometry
+        edges, normals, weights, local_lengths = self.geometry(vertices)
         velocity = vertex_velocity(self.mesh.faces, weights, v, self.mesh.n_vertices)
         off_diagonal = wedge_coefficients(
             edges, normals, velocity, local_lengths, self.rows, self.is_diagonal, self.crow_indices
