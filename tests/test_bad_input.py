@@ -227,8 +227,11 @@ def test_gradient_of_a_constant_on_a_tilted_plane_is_refused():
 # ---------------------------------------------------------------------------- API: failed writes
 def _disk_full(*args, **kwargs):
     target = args[0]
-    with open(target, "wb") as handle:  # a partial file, as a full disk leaves it
-        handle.write(b"partial")
+    if hasattr(target, "write"):
+        target.write(b"partial")  # a partial file, as a full disk leaves it
+    else:
+        with open(target, "wb") as handle:
+            handle.write(b"partial")
     raise OSError(errno.ENOSPC, "No space left on device")
 
 

@@ -92,7 +92,7 @@ def write_obj(path, text):
         ("info", None, "mesh file not found"),
         ("flow", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n", "out of range"),
         ("flow", "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n", "zero-area"),
-        ("flow", "v 0 0 zero\n", "cannot read"),
+        ("flow", "v 0 0 zero\n", "mesh.obj:1: could not convert string to float"),
         ("info", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "out of range"),
     ],
 )

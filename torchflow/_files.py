@@ -5,6 +5,7 @@ file or the finished new one, and a failure half-way (disk full, an exception in
 writer, Ctrl-C) leaves neither a truncated file nor the temporary one behind.
 """
 import contextlib
+import glob
 import os
 import secrets
 from pathlib import Path
@@ -18,15 +19,24 @@ def atomic_path(path):
     the temporary file is removed and ``path`` is left as it was.
     """
     path = Path(path)
-    temporary = path.with_name(f".{path.name}.{secrets.token_hex(4)}.part{path.suffix}")
+    # The suffix in lower case: writers that add their own suffix to a name lacking it (numpy's
+    # ".npz", ".npy") check it case-sensitively, and would write elsewhere than here.
+    temporary = path.with_name(f".{path.name}.{secrets.token_hex(4)}.part{path.suffix.lower()}")
     # Created with the mode a plain open() gives (0o666 less the umask), unlike mkstemp's 0o600.
     os.close(os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+    strays = []
     try:
         yield Path(temporary)
+        # A writer that appended a suffix of its own left the temporary empty: refuse to
+        # rename an empty file over ``path``.
+        strays = list(temporary.parent.glob(glob.escape(temporary.name) + "?*"))
+        if strays:
+            raise RuntimeError(f"the writer of {path} wrote to {strays[0].name} instead of the name it was given")
         os.replace(temporary, path)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(temporary)
+        for leftover in [temporary, *strays]:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(leftover)
         raise
 
 

@@ -7,6 +7,9 @@ line on stderr and exits with status 2 (no traceback); all of these are checked 
 the mesh is loaded where they can be. When every flowline escaped (NaN or beyond the
 field's speed bound) nothing is written and the status is 1. Files are written under a
 temporary name in their folder and renamed into place, so a failure leaves none behind.
+SIGINT, SIGTERM and SIGHUP (Ctrl-C, ``timeout``, schedulers, ``docker stop``, a closed
+terminal) stop a command the same way: the temporary file is removed, an older file of that
+name is kept, one line goes to stderr and the status is 128 plus the signal's number.
 
 The ``torchflow`` program (:func:`entry`, not :func:`main`, which tests and scripts may call
 in their own process) turns on PyTorch's transparent-huge-page allocation
@@ -20,7 +23,9 @@ import argparse
 import contextlib
 import math
 import os
+import signal
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -41,12 +46,51 @@ MAX_SUBDIVISIONS = 9
 DEFAULT_MAX_MEMORY_GB = 4.0
 #: A .npy field whose tangential part is a smaller share of its mean norm is refused as normal.
 NORMAL_FIELD_SHARE = 1e-6
+#: The largest --max-memory in GB (a petabyte): beyond any machine, and far from float overflow in bytes.
+MAX_MEMORY_GB = 1e6
 #: Status when the command ran but no flowline came out usable.
 NO_FLOWLINES_STATUS = 1
 
 
 class CommandError(Exception):
     """A problem to report in one line, with exit status 2."""
+
+
+#: Signals that stop the program as Ctrl-C does (``timeout``, schedulers, ``docker stop``, a closed terminal).
+TERMINATION_SIGNALS = ("SIGTERM", "SIGHUP")
+
+
+class _Terminated(BaseException):
+    """A termination signal, raised where the program is (a BaseException, as KeyboardInterrupt)
+    so that the writers' clean-up runs on the way out."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise _Terminated(signum)
+
+
+@contextlib.contextmanager
+def _terminations_raise():
+    """While a command runs, SIGTERM and SIGHUP raise :class:`_Terminated` (main thread only).
+
+    Signals that the caller set to be ignored or handled (``nohup``, a host program's own
+    handler) are left as they are, and every handler is restored afterwards.
+    """
+    replaced = {}
+    if threading.current_thread() is threading.main_thread():
+        for name in TERMINATION_SIGNALS:
+            number = getattr(signal, name, None)
+            if number is not None and signal.getsignal(number) is signal.SIG_DFL:
+                replaced[number] = signal.signal(number, _raise_terminated)
+    try:
+        yield
+    finally:
+        for number, previous in replaced.items():
+            signal.signal(number, previous)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -79,7 +123,9 @@ def _reading(path):
     except (FileNotFoundError, IsADirectoryError) as error:
         raise CommandError(str(error)) from None
     except MeshError as error:
-        raise CommandError(f"{path}: {error}") from None
+        # The file readers' own messages start with the file's name (and line).
+        named = str(error).startswith(str(path))
+        raise CommandError(str(error) if named else f"{path}: {error}") from None
     except (OSError, UnicodeDecodeError, ValueError, IndexError) as error:
         raise CommandError(f"cannot read {path}: {error}") from None
 
@@ -126,7 +172,7 @@ def _field_file(name):
     if name in FIELDS:
         return None
     path = Path(name)
-    if path.suffix != ".npy":
+    if path.suffix.lower() != ".npy":
         raise CommandError(f"--field must be one of {', '.join(FIELDS)} or a .npy file, got {name!r}")
     if not path.is_file():
         raise CommandError(f"field file not found: {path}")
@@ -258,6 +304,10 @@ def _flow_and_render(mesh, args, mesh_label):
             from .viz import render
         except ImportError as error:
             raise CommandError(f"rendering needs matplotlib ({error}): pip install 'torchflow[viz]', or pass --out ''") from None
+        except ValueError as error:
+            # matplotlib refuses an unknown backend in its environment variable at import.
+            raise CommandError(f"matplotlib cannot start: {str(error).split(';')[0]} (environment MPLBACKEND="
+                               f"{os.environ.get('MPLBACKEND', '')!r}); unset it or set MPLBACKEND=Agg, or pass --out ''") from None
     t = args.t * mesh.characteristic_length
     n = default_sample_count(mesh, t) if args.n is None else args.n
     options = _solver_options(mesh, n, args)
@@ -416,7 +466,7 @@ def _flow_options(parser, default_out):
     parser.add_argument("--scheme", choices=SCHEMES, default="auto",
                         help="derivation: thesis (D_v), stable (monotone, cannot blow up), auto (thesis where its flow "
                              "stays bounded, else stable; default)")
-    parser.add_argument("--max-memory", type=_number(float, 1e-3, finite=True, what="a positive number of GB"),
+    parser.add_argument("--max-memory", type=_number(float, 1e-3, MAX_MEMORY_GB, what=f"a positive number of GB, at most {MAX_MEMORY_GB:g}"),
                         default=DEFAULT_MAX_MEMORY_GB,
                         help=f"refuse a solve needing more GB than this for samples and basis (default: {DEFAULT_MAX_MEMORY_GB:g})")
     parser.add_argument("--out", type=lambda text: Path(text) if text else None, default=default_out,
@@ -454,7 +504,13 @@ def build_parser():
 def main(argv=None):
     args = build_parser().parse_args(argv)
     try:
-        return args.run(args)
+        with _terminations_raise():
+            return args.run(args)
+    except (KeyboardInterrupt, _Terminated) as stop:
+        number = stop.signum if isinstance(stop, _Terminated) else signal.SIGINT
+        print(f"torchflow {args.command}: stopped by {signal.Signals(number).name}; no partial file was left behind",
+              file=sys.stderr)
+        return 128 + int(number)
     except CommandError as error:
         message = str(error)
     except MemoryError as error:

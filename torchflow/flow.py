@@ -26,10 +26,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._files import atomic_path
+from ._files import atomic_open
 from .expm import default_tol, expm_multiply
+from .expm.info import ExpmInfo
 from .expm.memory import check_solve_memory
 from . import time_grid
+from .mesh import TriMesh
 from .operators import CovariantDerivative
 from .schemes import SchemeChoice, SchemeWarning, check_scheme, range_certificate, stable_flow
 
@@ -59,6 +61,10 @@ class Flowlines:
     escaped : (|V|,) bool tensor, flowlines that moved further than the speed bound
     escape_factor : float, the margin of that bound in units of the local edge length
     scheme : SchemeChoice, the derivation that ran (``"thesis"`` or ``"stable"``) and why
+
+    ``torch.save(result, path)`` pickles it; ``torch.load``'s default ``weights_only=True``
+    reads it back inside ``torch.serialization.safe_globals(torchflow.flow.SAFE_GLOBALS)``
+    (``weights_only=False`` also works, for files you trust). ``save`` writes portable files.
     """
 
     points: torch.Tensor
@@ -102,10 +108,9 @@ class Flowlines:
     def save(self, path, *, compress=True):
         """Write ``.npz`` (points, times, vertices, faces, field), or ``.ply``/``.obj``/``.vtk`` polylines.
 
-        ``compress`` (``.npz`` only): zip-deflate the arrays. Float64 samples shrink to about
-        60 % but take some 15 times longer to write: at 163842 vertices and 30 samples 83 MB in
-        3.6 s against 138 MB in 0.23 s, at 2621442 75–83 s for the compressed file
-        (benchmarks/RESULTS.md, eleventh session).
+        The format is chosen by the suffix, in any case (``lines.NPZ`` is an archive).
+        ``compress`` (``.npz`` only): zip-deflate the arrays; float64 samples shrink to about
+        60 % but take some 15 times longer to write.
 
         The file is written under a temporary name in the same folder and renamed into
         place: a failed write leaves no partial file.
@@ -117,9 +122,10 @@ class Flowlines:
         if suffix != ".npz" and not compress:
             raise ValueError(f"compress=False applies to .npz files only, not {suffix!r}")
         if suffix == ".npz":
-            with atomic_path(path) as temporary:
+            # Through an open file: numpy appends ".npz" to a name that lacks it in lower case.
+            with atomic_open(path, "wb") as handle:
                 (np.savez_compressed if compress else np.savez)(
-                    temporary,
+                    handle,
                     points=self.points.detach().cpu().numpy(),
                     times=self.times.detach().cpu().numpy(),
                     vertices=self.mesh.vertices.detach().cpu().numpy(),
@@ -131,6 +137,10 @@ class Flowlines:
 
             save_polylines(path, self.points)
         return path
+
+
+#: The classes a pickled :class:`Flowlines` holds, for ``torch.serialization.safe_globals``.
+SAFE_GLOBALS = [Flowlines, TriMesh, ExpmInfo, SchemeChoice]
 
 
 def closest_points(mesh, points, *, progress=False, chunk=20000):

@@ -39,6 +39,7 @@ import torch
 
 from .operators import cotan_laplacian, div, grad
 from .sparse import to_scipy
+from .vertex_ids import as_vertex_ids
 
 __all__ = ["geodesic_distance", "METHODS"]
 
@@ -166,8 +167,9 @@ def geodesic_distance(mesh, sources, *, method="robust", t=None, max_distance=No
     Parameters
     ----------
     mesh : TriMesh
-    sources : int, sequence of int or 1-D integer tensor
-        Vertex ids of the source set (its distance is 0, to rounding for the heat methods).
+    sources : int, sequence of int, 1-D integer array/tensor, or (|V|,) bool mask
+        The source set (its distance is 0, to rounding for the heat methods): vertex ids of any
+        integer type, or a mask True at the sources. Floats are refused, not truncated.
     method : {"robust", "heat", "exact"}
         ``"robust"``: heat method on the intrinsic Delaunay triangulation (potpourri3d);
         ``"heat"``: plain heat method on the mesh's cotangent Laplacian (no extra package);
@@ -190,9 +192,11 @@ def geodesic_distance(mesh, sources, *, method="robust", t=None, max_distance=No
 
     Raises
     ------
+    TypeError
+        Sources that are not integers or a boolean mask (floats, None, text).
     ValueError
-        For an unknown method, an option the method does not take, or sources that are not
-        referenced vertex ids.
+        For an unknown method, an option the method does not take, a mask of the wrong length, or
+        sources that are not referenced vertex ids.
     ImportError
         When the method's package (potpourri3d, tvb-gdist) is not installed.
 
@@ -210,7 +214,7 @@ def geodesic_distance(mesh, sources, *, method="robust", t=None, max_distance=No
     if max_distance is not None and method != "exact":
         raise ValueError(f"max_distance is an option of method='exact', not of method={method!r}")
     vertices = _cached(mesh, "vertices", _Vertices)
-    sources = np.unique(np.atleast_1d(np.asarray(torch.as_tensor(sources).cpu(), dtype=np.int64)))
+    sources = np.unique(as_vertex_ids(sources, mesh.n_vertices, name="sources").cpu().numpy())
     if sources.size == 0 or sources.min() < 0 or sources.max() >= mesh.n_vertices:
         raise ValueError(f"sources must be non-empty vertex ids in [0, {mesh.n_vertices}), got {sources.tolist()[:10]}")
     if (vertices.position[sources] < 0).any():

@@ -27,6 +27,10 @@ _FLOAT_DTYPES = (torch.float32, torch.float64)
 _EDGE_CHUNK = 2**16
 
 
+_META = ("meta tensors hold no values, and a mesh's validation and geometry need them: build the mesh on "
+         "'cpu' or 'cuda' (torch.device('meta') is for shape tracing only)")
+
+
 def _as_vertex_tensor(vertices, dtype, device):
     if isinstance(vertices, np.ndarray):
         if not np.issubdtype(vertices.dtype, np.floating):
@@ -36,6 +40,8 @@ def _as_vertex_tensor(vertices, dtype, device):
         raise TypeError(f"vertices must be a torch.Tensor or numpy array, got {type(vertices).__name__}")
     if dtype is None and vertices.dtype == torch.float16:
         raise MeshError("vertices must be float32 or float64, got torch.float16")
+    if vertices.device.type == "meta":
+        raise MeshError(_META)
     return vertices.to(device=device, dtype=dtype)
 
 
@@ -48,6 +54,8 @@ def _as_face_tensor(faces, device):
         raise TypeError(f"faces must be a torch.Tensor or numpy array, got {type(faces).__name__}")
     if faces.dtype.is_floating_point or faces.dtype.is_complex or faces.dtype == torch.bool:
         raise MeshError(f"faces must be an integer tensor, got {faces.dtype}")
+    if faces.device.type == "meta":
+        raise MeshError(_META)
     return faces.to(device=device, dtype=torch.long)
 
 
@@ -57,6 +65,8 @@ def _available_device(device):
         device = torch.device(device)
     except (RuntimeError, TypeError) as error:
         raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda:0', got {device!r} ({error})") from None
+    if device.type == "meta":
+        raise MeshError(_META)
     if device.type == "cuda":
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if count == 0:
@@ -69,17 +79,57 @@ def _available_device(device):
     return device
 
 
-def _read_stl(path):
-    """STL triangles with coincident corners merged: (vertices, faces, notes)."""
+#: STL corners closer than this fraction of the bounding-box diagonal are one vertex: relative,
+#: so that a mesh in small units (edges of 1e-9) keeps its triangles.
+STL_MERGE_TOLERANCE = 1e-10
+
+
+def _read_with_trimesh(path, kind):
+    """(vertices, faces) as trimesh reads them (``process=False``: as written).
+
+    trimesh raises whatever its parser meets (KeyError, ValueError, struct.error …) on a
+    malformed file; they come out as one MeshError naming the file.
+    """
     import trimesh
 
-    loaded = trimesh.load(str(path), process=False, force="mesh")
-    corners = len(loaded.vertices)
-    loaded.merge_vertices(merge_tex=True, merge_norm=True)
-    vertices, faces = np.asarray(loaded.vertices), np.asarray(loaded.faces)
+    try:
+        loaded = trimesh.load(str(path), file_type=kind, process=False, force="mesh")
+        vertices, faces = np.asarray(loaded.vertices, dtype=np.float64), np.asarray(loaded.faces)
+    except MemoryError:
+        raise
+    except KeyError as error:
+        raise MeshError(f"{path}: not a readable {kind.upper()} mesh: no {error} property or element "
+                        "(vertices need x, y and z; faces vertex_indices)") from None
+    except Exception as error:  # noqa: BLE001 - any parser failure on a malformed file
+        raise MeshError(f"{path}: not a readable {kind.upper()} mesh ({type(error).__name__}: {error})") from None
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or (len(faces) and faces.shape[1] != 3):
+        raise MeshError(f"{path}: not a triangle mesh ({kind.upper()} with vertices {vertices.shape}, faces {faces.shape})")
+    return vertices, faces
+
+
+def _read_stl(path):
+    """STL triangles with coincident corners merged: (vertices, faces, notes).
+
+    Corners are one vertex when they agree to :data:`STL_MERGE_TOLERANCE` times the bounding-box
+    diagonal (snapped to that grid), in the order of their first appearance.
+    """
+    corners, faces = _read_with_trimesh(path, "stl")
+    if len(corners) == 0:
+        return corners, faces.reshape(0, 3), ()
+    low, high = corners.min(0), corners.max(0)
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        return corners, faces, ()  # validation names the NaN/inf corners
+    step = STL_MERGE_TOLERANCE * max(float(np.linalg.norm(high - low)), np.finfo(np.float64).tiny)
+    cells = np.round((corners - low) / step)
+    _, first, inverse = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    vertices = corners[first[order]]
+    faces = rank[inverse.reshape(-1)][faces]
     notes = ()
-    if len(vertices) < corners:
-        notes = (f"STL has no shared vertices: merged its {corners} triangle corners into {len(vertices)} vertices",)
+    if len(vertices) < len(corners):
+        notes = (f"STL has no shared vertices: merged its {len(corners)} triangle corners into {len(vertices)} vertices",)
     return vertices, faces, notes
 
 
@@ -107,6 +157,11 @@ class TriMesh:
     Vertices that no face references are kept (indices are never changed behind your
     back); they have zero vertex area, and the flow leaves them where they are.
     ``repair(remove_unreferenced=True)`` drops them explicitly.
+
+    A mesh pickles without its cache (``torch.save(mesh, path)``). ``torch.load``'s default
+    ``weights_only=True`` reads it back inside
+    ``torch.serialization.safe_globals([torchflow.TriMesh])``; ``weights_only=False`` also
+    works, for files you trust.
     """
 
     #: What loading changed, in plain words (STL corners merged); see :meth:`load`.
@@ -135,6 +190,15 @@ class TriMesh:
                 self.cache.put("face_areas", geometry.areas)
                 self.cache.put("face_normals", geometry.normals)
                 self.cache.put("hat_gradients", hat_gradients_from_edges(geometry.from_last, geometry.to_second, geometry.cross))
+
+    def __getstate__(self):
+        # The cache is rebuilt on demand: it may hold what cannot be pickled (a sparse
+        # factorisation), and it would decide which classes a weights_only load must allow.
+        return {key: value for key, value in self.__dict__.items() if key != "cache"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self.cache = MeshCache()
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -170,10 +234,7 @@ class TriMesh:
         elif suffix == ".off":
             vertices, faces = _read_off(path)
         elif suffix == ".ply":
-            import trimesh
-
-            loaded = trimesh.load(str(path), process=False, force="mesh")
-            vertices, faces = np.asarray(loaded.vertices), np.asarray(loaded.faces)
+            vertices, faces = _read_with_trimesh(path, "ply")
         elif suffix == ".stl":
             vertices, faces, notes = _read_stl(path)
         else:
@@ -407,6 +468,13 @@ _OBJ_ANY_VERTEX = re.compile(rb"^\s*v\s", re.M)
 _OBJ_ANY_FACE = re.compile(rb"^\s*f\s", re.M)
 
 
+def _coordinates(tokens):
+    """[x, y, z] of a vertex line's first three tokens; ValueError when there are fewer or they are not numbers."""
+    if len(tokens) < 3:
+        raise ValueError(f"a vertex needs 3 coordinates, got {len(tokens)}")
+    return [float(x) for x in tokens]
+
+
 def _read_obj(path):
     """(vertices, faces) of an OBJ file: the plain layout vectorised, anything else line by line."""
     plain = _read_obj_plain(path)
@@ -439,10 +507,14 @@ def _read_obj_lines(path):
             parts = line.split()
             if not parts:
                 continue
-            if parts[0] == "v":
-                vertices.append([float(x) for x in parts[1:4]])
-            elif parts[0] == "f":
-                corners = [int(p.split("/")[0]) for p in parts[1:]]
+            try:
+                if parts[0] == "v":
+                    vertices.append(_coordinates(parts[1:4]))
+                elif parts[0] == "f":
+                    corners = [int(p.split("/")[0]) for p in parts[1:]]
+            except ValueError as error:
+                raise MeshError(f"{path}:{line_number}: {error}") from None
+            if parts[0] == "f":
                 if len(corners) < 3:
                     raise MeshError(f"{path}:{line_number}: a face needs at least 3 corners, got {len(corners)}")
                 # OBJ indices are 1-based, negative ones count back from the last vertex read.
@@ -518,13 +590,24 @@ def _read_off_lines(path):
         n_vertices, n_faces = int(counts[0]), int(counts[1])
     except (IndexError, ValueError):
         raise MeshError(f"{path}: the OFF counts line must start with the vertex and face counts, got {' '.join(counts)!r}") from None
+    if n_vertices < 0 or n_faces < 0:
+        raise MeshError(f"{path}: the OFF header announces {n_vertices} vertices and {n_faces} faces; counts cannot be negative")
     if len(body) < n_vertices + n_faces:
         raise MeshError(f"{path}: header announces {n_vertices} vertices and {n_faces} faces, file is shorter")
-    vertices = np.asarray([[float(x) for x in row[:3]] for _, row in body[:n_vertices]], dtype=np.float64)
+    vertices = []
+    for line_number, row in body[:n_vertices]:
+        try:
+            vertices.append(_coordinates(row[:3]))
+        except ValueError as error:
+            raise MeshError(f"{path}:{line_number}: {error}") from None
+    vertices = np.asarray(vertices, dtype=np.float64)
     faces, face_lines = [], []
     for line_number, row in body[n_vertices : n_vertices + n_faces]:
-        k = int(row[0])
-        corners = [int(x) for x in row[1 : 1 + k]]
+        try:
+            k = int(row[0])
+            corners = [int(x) for x in row[1 : 1 + k]]
+        except ValueError as error:
+            raise MeshError(f"{path}:{line_number}: {error}") from None
         if k < 3 or len(corners) < k:
             raise MeshError(f"{path}:{line_number}: a face needs at least 3 corners, got {min(k, len(corners))}")
         for i in range(1, k - 1):

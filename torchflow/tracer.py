@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import List, Optional, Union
 
+import numpy as np
 import torch
 
 from ._gather import gather_rows
@@ -28,6 +29,7 @@ from .mesh import TriMesh
 from .field_checks import check_face_field, check_tangent
 from .fields.ops import tangential
 from .operators.gradient import hat_gradients
+from .vertex_ids import as_vertex_ids
 
 __all__ = ["StopReason", "TraceResult", "Tracer", "trace"]
 
@@ -190,6 +192,19 @@ def _interpolate(keys, values, query):
     return value_low + weight[..., None] * (value_high - value_low)
 
 
+def _is_point_pair(seeds):
+    """Whether ``seeds`` is (face ids, barycentric): a pair whose second item is 2-D, (S, 3).
+
+    Two integers, of whatever integer type, are two vertex ids.
+    """
+    if not (isinstance(seeds, (tuple, list)) and len(seeds) == 2):
+        return False
+    second = seeds[1]
+    if isinstance(second, (torch.Tensor, np.ndarray)):
+        return second.ndim == 2
+    return isinstance(second, (tuple, list)) and len(second) > 0 and all(isinstance(row, (tuple, list)) for row in second)
+
+
 class Tracer:
     """Face-walking tracer bound to one mesh; the mesh tables are built once.
 
@@ -278,14 +293,9 @@ class Tracer:
 
     def _seed_locations(self, seeds):
         mesh = self.mesh
-        if isinstance(seeds, (tuple, list)) and len(seeds) == 2 and not isinstance(seeds[0], int):
+        if _is_point_pair(seeds):
             return self._point_seeds(*seeds)
-        vertex = torch.as_tensor(seeds, device=mesh.device)
-        if vertex.dtype.is_floating_point or vertex.dtype == torch.bool or vertex.is_complex():
-            raise TypeError(f"vertex seeds must be an integer tensor, got {vertex.dtype}")
-        if vertex.ndim != 1:
-            raise ValueError(f"vertex seeds must be a 1-D tensor of vertex ids, got shape {tuple(vertex.shape)}")
-        vertex = vertex.long()
+        vertex = as_vertex_ids(seeds, mesh.n_vertices, name="vertex seeds", device=mesh.device)
         out_of_range = (vertex < 0) | (vertex >= mesh.n_vertices)
         if bool(out_of_range.any()):
             raise IndexError(
@@ -587,10 +597,11 @@ def trace(
     mesh : TriMesh
     v : (|F|, 3) tensor, the mesh's dtype and device
         One tangent vector per face (a normal component is dropped, with a warning).
-    seeds : (S,) integer tensor, or tuple (face_ids, barycentric)
-        Vertex ids, or points given as face ids (S,) with barycentric coordinates (S, 3) in the
-        corner order of ``mesh.faces`` (non-negative, summing to 1; zeros put a seed on an edge
-        or vertex).
+    seeds : (S,) integers, (|V|,) bool mask, or tuple (face_ids, barycentric)
+        Vertex ids (of any integer type; a bool mask selects where it is True), or points given
+        as face ids (S,) with barycentric coordinates (S, 3) in the corner order of
+        ``mesh.faces`` (non-negative, summing to 1; zeros put a seed on an edge or vertex). A
+        pair is read as points only when its second item is 2-D, (S, 3).
     max_length : float, optional
         Stop each path at this length (reason ``"length"``).
     max_time : float, optional

@@ -192,7 +192,7 @@ def _face_vectors(vertices: torch.Tensor, faces: torch.Tensor) -> Tuple[torch.Te
 
 def _zero_area_mask(face_cross: torch.Tensor, repeated: torch.Tensor, bbox_diag: float) -> Tuple[torch.Tensor, float, torch.Tensor]:
     """Faces without repeated indices whose area is <= ZERO_AREA_FACTOR * bbox_diag^2, the threshold, the areas."""
-    threshold = ZERO_AREA_FACTOR * bbox_diag**2
+    threshold = ZERO_AREA_FACTOR * bbox_diag * bbox_diag
     area = torch.linalg.vector_norm(face_cross, dim=1).mul_(0.5)
     return (area <= threshold) & ~repeated, threshold, area
 
@@ -285,7 +285,11 @@ def _dtype_range_problem(dtype, faces, face_cross, vertices, bbox_diag) -> Optio
     squares in range (float64 at any everyday scale) no pass over the faces is needed.
     """
     limits = torch.finfo(dtype)
-    if (4e-24 * bbox_diag**2) ** 2 > limits.tiny * _RANGE_MARGIN and bbox_diag**4 * _RANGE_MARGIN < limits.max:
+    # Products, not powers: a Python float's ** raises OverflowError where * gives inf.
+    squared_diag = bbox_diag * bbox_diag
+    if (4e-24 * squared_diag) * (4e-24 * squared_diag) > limits.tiny * _RANGE_MARGIN and (
+        squared_diag * squared_diag * _RANGE_MARGIN < limits.max
+    ):
         return None
     area = 0.5 * torch.linalg.vector_norm(face_cross, dim=1)
     corners = gather_rows(vertices.detach().double(), faces)
@@ -297,15 +301,16 @@ def _dtype_range_problem(dtype, faces, face_cross, vertices, bbox_diag) -> Optio
     )
     name = str(dtype).replace("torch.", "")
     hint = "rescale the vertices (e.g. to unit size)" + (" or use float64" if dtype != torch.float64 else "")
-    if not largest**2 * _RANGE_MARGIN < limits.max:
+    if not largest * largest * _RANGE_MARGIN < limits.max:
         return (
-            f"the mesh is too large for {name}: face areas and squared edge lengths reach {largest:.3g}, and "
+            f"the mesh is too large for {name}: face areas and squared edge lengths reach "
+            f"{f'{largest:.3g}' if math.isfinite(largest) else 'beyond float64'}, and "
             f"their squares overflow {name} (largest {limits.max:.3g}) inside the operators — {hint}"
         )
-    if not smallest**2 > limits.tiny * _RANGE_MARGIN:
+    if not smallest * smallest > limits.tiny * _RANGE_MARGIN:
         return (
             f"the mesh is too small for {name}: face areas or squared edge lengths go down to {smallest:.3g}, and their squares "
-            f"underflows {name} (smallest normal {limits.tiny:.3g}) inside the operators — {hint}"
+            f"underflow {name} (smallest normal {limits.tiny:.3g}) inside the operators — {hint}"
         )
     return None
 
@@ -659,6 +664,8 @@ class MeshReport:
     min_edge_length: float
     max_edge_length: float
     bbox_diag: float
+    range_problem: Optional[str] = None
+    """Why the operators would overflow or underflow in the vertices' dtype at this scale, or None."""
 
     @property
     def n_degenerate_faces(self) -> int:
@@ -688,6 +695,8 @@ class MeshReport:
             (self.n_fold_overs, "fold-over (neighbouring faces nearly opposite)", "fold-overs (neighbouring faces nearly opposite)"),
         ]
         found = [_plural(count, singular, plural) for count, singular, plural in defects if count]
+        if self.range_problem:
+            found.append(self.range_problem)
         return "\n".join(
             [
                 f"{vertices}, {self.n_faces} faces, {self.n_edges} edges",
@@ -761,6 +770,9 @@ def mesh_report(vertices, faces, *, fold_cos: float = -0.9) -> MeshReport:
     min_angle, _ = _finite_min_max(torch.cat(angles))
     edge_vectors = vertices.detach().double()[topo.edges[:, 1]] - vertices.detach().double()[topo.edges[:, 0]]
     min_edge, max_edge = _finite_min_max(torch.linalg.vector_norm(edge_vectors, dim=1))
+    range_problem = None
+    if not len(_non_finite_vertices(vertices)):
+        range_problem = _dtype_range_problem(vertices.dtype, proper, face_cross[~repeated], vertices, bbox_diag)
 
     return MeshReport(
         n_vertices=n_vertices,
@@ -783,4 +795,5 @@ def mesh_report(vertices, faces, *, fold_cos: float = -0.9) -> MeshReport:
         min_edge_length=min_edge,
         max_edge_length=max_edge,
         bbox_diag=bbox_diag,
+        range_problem=range_problem,
     )
