@@ -9,6 +9,6 @@
 """
 from . import functional
 from .functional import FlowInfo
-from .modules import FaceField, Flow, MLPField, PotentialField, SpectralField
+from .modules import CheckpointWarning, FaceField, Flow, MLPField, PotentialField, SpectralField
 
-__all__ = ["FaceField", "Flow", "FlowInfo", "MLPField", "PotentialField", "SpectralField", "functional"]
+__all__ = ["CheckpointWarning", "FaceField", "Flow", "FlowInfo", "MLPField", "PotentialField", "SpectralField", "functional"]

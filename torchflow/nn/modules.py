@@ -14,7 +14,33 @@ and ``.double()`` move them.
 
 ``Flow`` also comes mesh-free, ``Flow(t=...)(mesh, v, features)``, like
 :func:`torchflow.nn.functional.flow`.
+
+Checkpoints
+-----------
+A mesh-bound module's ``state_dict()`` holds its mesh (``vertices``, ``faces``), its
+per-mesh buffers (``normals`` and ``face_areas``, with ``hat_gradients`` or
+``eigen_gradients``), its parameters, and a ``Flow``'s sample ``times``, all plain tensors:
+``torch.save(module.state_dict(), path)`` and ``module.load_state_dict(torch.load(path))``
+need nothing more (torch's default ``weights_only=True``). Loading is restoring: a module
+built on another mesh of the same sizes then computes on the loaded mesh, exactly as the
+module that was saved. With ``strict=False``, per-mesh buffers missing from the state dict
+are rebuilt from the loaded mesh; per-mesh buffers that come without their mesh are not
+used (the module keeps its mesh and its own buffers, with a :class:`CheckpointWarning`
+where they differ). A state dict of other sizes gets torch's size-mismatch error.
+
+A whole module, ``torch.save(module, path)``, is pickled without the mesh object (it is
+rebuilt from the buffers, so what the mesh had cached, e.g. a geodesic solver, is not
+written). Load it with ``torch.load(path, weights_only=False)``, for files you trust, or
+with torch's default and the module's class allowed::
+
+    with torch.serialization.safe_globals([torchflow.nn.SpectralField]):
+        module = torch.load(path)
+
+(for an :class:`MLPField` also ``torch.nn.Sequential``, ``torch.nn.Linear`` and the
+activation's class, ``torch.nn.SiLU`` by default).
 """
+import warnings
+
 import torch
 from torch import nn
 
@@ -55,8 +81,18 @@ def _initial_parameter(name, value, shape, mesh):
     return nn.Parameter(value.detach().clone())
 
 
+class CheckpointWarning(UserWarning):
+    """A state dict gave per-mesh buffers without their mesh: the module kept its own."""
+
+
 class _MeshModule(nn.Module):
-    """Holds a mesh's vertices and faces as buffers and rebuilds it where they move."""
+    """Holds a mesh's vertices and faces as buffers and rebuilds it where they move or load.
+
+    Subclasses list their per-mesh buffers in ``_MESH_BUFFERS`` (computed by
+    :meth:`_mesh_buffer`), so that a load which brings a mesh brings or rebuilds them too.
+    """
+
+    _MESH_BUFFERS = ()
 
     def __init__(self, mesh):
         super().__init__()
@@ -68,9 +104,73 @@ class _MeshModule(nn.Module):
 
     @property
     def mesh(self):
-        if self._mesh.vertices.device != self.vertices.device or self._mesh.dtype != self.vertices.dtype:
-            self._mesh = TriMesh(self.vertices, self.faces, validate=False)
+        """The :class:`~torchflow.TriMesh` of the buffers ``vertices`` and ``faces`` (not validated again)."""
+        mesh = self._mesh
+        if mesh is None or mesh.vertices.device != self.vertices.device or mesh.dtype != self.vertices.dtype:
+            self._mesh = self._buffers_mesh()
         return self._mesh
+
+    def _buffers_mesh(self):
+        # Copies: a later load writes into the buffers in place, and must not change (nor leave
+        # stale caches on) a mesh already handed out.
+        return TriMesh(self.vertices.detach().clone(), self.faces.clone(), validate=False)
+
+    def _mesh_buffer(self, name, mesh):
+        """The per-mesh buffer ``name`` computed on ``mesh`` (detached)."""
+        return {"normals": mesh.face_normals, "face_areas": mesh.face_areas}[name].detach().clone()
+
+    def _register_mesh_buffers(self, mesh):
+        """Register the per-mesh buffers computed on ``mesh``, but those a subclass registered first."""
+        for name in self._MESH_BUFFERS:
+            if name not in self._buffers:
+                self.register_buffer(name, self._mesh_buffer(name, mesh))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args):
+        if self.vertices is None:  # a mesh-free Flow
+            return super()._load_from_state_dict(state_dict, prefix, *args)
+
+        def loads(name):
+            # torch copies an entry only where its shape fits (and reports the others).
+            value = state_dict.get(prefix + name)
+            return isinstance(value, torch.Tensor) and value.shape == getattr(self, name).shape
+
+        mesh_loads = loads("vertices") or loads("faces")
+        loaded = [name for name in self._MESH_BUFFERS if loads(name)]
+        # Buffers of a mesh the state dict does not hold describe some other mesh: keep our own.
+        own = {} if mesh_loads else {name: getattr(self, name).clone() for name in loaded}
+        super()._load_from_state_dict(state_dict, prefix, *args)
+        if mesh_loads:
+            self._mesh = self._buffers_mesh()
+            for name in self._MESH_BUFFERS:
+                if name not in loaded:
+                    setattr(self, name, self._mesh_buffer(name, self._mesh))
+            return
+        differ = [name for name, value in own.items() if not _close(getattr(self, name), value)]
+        for name, value in own.items():
+            setattr(self, name, value)
+        if differ:
+            warnings.warn(
+                f"{type(self).__name__}.load_state_dict: the state dict has {', '.join(prefix + n for n in differ)} "
+                f"but not the mesh ({prefix}vertices, {prefix}faces) they were computed on, and they differ "
+                "from this module's: kept the module's mesh and its own buffers (load the mesh too to restore "
+                "the saved module)",
+                CheckpointWarning,
+                stacklevel=4,
+            )
+
+    def __getstate__(self):
+        # The mesh object (and whatever it has cached, some of it not picklable) is rebuilt from
+        # the buffers on first use.
+        state = super().__getstate__()
+        if "_mesh" in state:
+            state["_mesh"] = None
+        return state
+
+
+def _close(a, b):
+    """Equal up to rounding (the same mesh's geometry computed on another device or dtype)."""
+    scale = float(b.abs().max()) if b.numel() else 0.0
+    return torch.allclose(a.to(b), b, rtol=0, atol=torch.finfo(b.dtype).eps ** 0.5 * scale)
 
 
 class Flow(_MeshModule):
@@ -168,13 +268,14 @@ class FaceField(_MeshModule):
     forward() -> (|F|, 3)
     """
 
+    _MESH_BUFFERS = ("normals", "face_areas")
+
     def __init__(self, mesh, init=None, *, normalized=False):
         super().__init__(mesh)
         if init is None:
             init = 0.01 * torch.randn(mesh.n_faces, 3, dtype=mesh.dtype, device=mesh.device)
         self.vectors = _initial_parameter("init", init, (mesh.n_faces, 3), mesh)
-        self.register_buffer("normals", mesh.face_normals.detach().clone())
-        self.register_buffer("face_areas", mesh.face_areas.detach().clone())
+        self._register_mesh_buffers(mesh)
         self.normalized = normalized
 
     def forward(self):
@@ -201,6 +302,8 @@ class PotentialField(_MeshModule):
     forward() -> (|F|, 3); parameters ``f``, ``g``: (|V|,)
     """
 
+    _MESH_BUFFERS = ("hat_gradients", "normals", "face_areas")
+
     def __init__(self, mesh, *, normalized=False, f=None, g=None):
         super().__init__(mesh)
         for name, value in (("f", f), ("g", g)):
@@ -210,10 +313,13 @@ class PotentialField(_MeshModule):
                 else:
                     value = torch.zeros(mesh.n_vertices, dtype=mesh.dtype, device=mesh.device)
             setattr(self, name, _initial_parameter(name, value, (mesh.n_vertices,), mesh))
-        self.register_buffer("hat_gradients", hat_gradients(mesh.vertices, mesh.faces).detach())
-        self.register_buffer("normals", mesh.face_normals.detach().clone())
-        self.register_buffer("face_areas", mesh.face_areas.detach().clone())
+        self._register_mesh_buffers(mesh)
         self.normalized = normalized
+
+    def _mesh_buffer(self, name, mesh):
+        if name == "hat_gradients":
+            return hat_gradients(mesh.vertices, mesh.faces).detach()
+        return super()._mesh_buffer(name, mesh)
 
     def forward(self):
         gradient_f = face_gradient(self.hat_gradients, self.faces, self.f)
@@ -240,16 +346,23 @@ class SpectralField(_MeshModule):
     forward() -> (|F|, 3); parameters ``alpha``, ``beta``: (k,)
     """
 
+    _MESH_BUFFERS = ("eigen_gradients", "normals", "face_areas")
+
     def __init__(self, mesh, k, *, normalized=True, alpha=None, beta=None):
         super().__init__(mesh)
+        # Registered first: its k is the argument here, the buffer's own width afterwards.
         self.register_buffer("eigen_gradients", eigenfunction_gradients(mesh, k).detach())
-        self.register_buffer("normals", mesh.face_normals.detach().clone())
-        self.register_buffer("face_areas", mesh.face_areas.detach().clone())
+        self._register_mesh_buffers(mesh)
         for name, value in (("alpha", alpha), ("beta", beta)):
             if value is None:
                 value = (torch.rand(k, dtype=mesh.dtype) - 0.5).to(mesh.device)
             setattr(self, name, _initial_parameter(name, value, (k,), mesh))
         self.normalized = normalized
+
+    def _mesh_buffer(self, name, mesh):
+        if name == "eigen_gradients":
+            return eigenfunction_gradients(mesh, self.eigen_gradients.shape[-1]).detach()
+        return super()._mesh_buffer(name, mesh)
 
     def forward(self):
         v = combine_eigenfunction_gradients(self.eigen_gradients, self.normals, self.alpha, self.beta)
