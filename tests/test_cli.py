@@ -137,12 +137,14 @@ def test_cache_dir_keeps_the_eigenpairs_and_the_picture_says_how_many_lines(tmp_
     assert "eigenpairs cached" in capsys.readouterr().out
 
 
-def test_cache_dir_on_a_file_is_one_line(tmp_path, capsys):
+def test_a_cache_dir_that_cannot_be_written_is_a_note_and_the_run_goes_on(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     status = main(["demo", "--subdivisions", "1", "--k", "5", "--cache-dir", str(blocker), "--out", "", "--quiet"])
-    error = capsys.readouterr().err
-    assert status == 2 and "--cache-dir" in error and "Traceback" not in error and len(error.strip().splitlines()) == 1
+    captured = capsys.readouterr()
+    assert status == 0 and captured.err == ""
+    assert f"note: the eigenpair cache {blocker} cannot be written (it is a file, not a folder)" in captured.out
+    assert "eigenpairs cached in" not in captured.out and blocker.read_text() == "x"
 
 
 def test_the_memory_limit_shrinks_the_basis_instead_of_refusing(tmp_path, capsys):

@@ -230,8 +230,17 @@ def _make_field(mesh, name, seed, k, cache_dir=None):
     except ValueError as error:
         hint = " (z is constant: a flat mesh in the xy plane has no grad-z; use --field lb)" if name in FIELDS[1:] else ""
         raise CommandError(f"--field {name}: {error}{hint}") from None
-    except OSError as error:
-        raise CommandError(f"--cache-dir {cache_dir}: cannot keep the eigenpairs there: {error.strerror or error}") from None
+
+
+def _cache_words(args):
+    """Where the lb field's eigenpairs are kept, for the summary (a cache that could not be written warned)."""
+    if args.field != "lb":
+        return ""
+    if args.cache_dir is None:
+        return "; --cache-dir DIR keeps its eigenpairs for the next run"
+    if args.cache_dir.is_dir() and os.access(args.cache_dir, os.W_OK | os.X_OK):
+        return f"; eigenpairs cached in {args.cache_dir}"
+    return ""
 
 
 def _solver_options(mesh, n, args):
@@ -349,9 +358,7 @@ def _flow_and_render(mesh, args, mesh_label):
         f"mesh: {mesh_label}: {mesh.n_vertices} vertices, {mesh.n_faces} faces, r_M = {mesh.characteristic_length:.4g}",
         *(f"note: {note}" for note in mesh.load_notes),
         *([f"note: {_order_line(mesh)}"] if renumbering_pays(mesh) else []),
-        f"field: {args.field}, normalized to unit mean norm ({clock['field']:.2f} s"
-        + (f"; eigenpairs cached in {args.cache_dir}" if args.field == "lb" and args.cache_dir else
-           "; --cache-dir DIR keeps its eigenpairs for the next run" if args.field == "lb" else "") + ")",
+        f"field: {args.field}, normalized to unit mean norm ({clock['field']:.2f} s{_cache_words(args)})",
         f"flow: t = {args.t:g} r_M = {t:.4g}, {result.n_samples} samples from every vertex ({clock['flow']:.2f} s)",
         f"scheme: {result.scheme.scheme} ({result.scheme.reason})",
         f"solver: {info.method}, {info.matvecs} products with " + ("D_v" if result.scheme.scheme == "thesis" else "S_v")

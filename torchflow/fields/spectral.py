@@ -4,14 +4,20 @@ L φ_k = λ_k A_V φ_k with the cotangent Laplacian L and the lumped mass A_V, s
 scipy's ``eigsh`` in shift-invert mode (a well-kept sparse eigensolver; this runs once
 per mesh on the CPU and the result is cached on the mesh and moved to its device, and,
 with ``cache_dir``, on disk between runs: 100 eigenpairs of a 2.6M-vertex mesh take
-minutes).
+minutes). A disk entry is trusted only after checks (its key, a checksum of its arrays,
+the eigenpairs' residual); a bad one is solved again and replaced, and a folder that
+cannot be written leaves the result uncached: both with a :class:`CacheWarning`.
 
     v_LB = β Σ_{k=1..K} (α_k grad φ_k + β_k J grad φ_k),   α_k, β_k ~ U(−0.5, 0.5),
 
 normalized to unit area-weighted mean norm (the constant φ_0 is skipped: its gradient
 vanishes).
 """
+import contextlib
 import hashlib
+import warnings
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +39,20 @@ def mesh_hash(mesh):
     return digest.hexdigest()[:24]
 
 
+class CacheWarning(UserWarning):
+    """The eigenpair disk cache was repaired or bypassed: a bad file solved again, or a folder not written.
+
+    The eigenpairs returned are right either way; the message names the file or folder and the fault.
+    """
+
+
+#: The arrays of a cache file: the eigenpairs, the :func:`mesh_hash` they belong to, and
+#: their :func:`_checksum` (over the key and both arrays).
+_ARRAYS = ("values", "vectors", "key", "checksum")
+#: What reading a damaged .npz raises: truncated or foreign bytes, a member's CRC, a pickled array.
+_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
+
+
 def _cache_files(cache_dir, key):
     """Eigenpair files of the mesh with this key, as (number of pairs, path)."""
     found = []
@@ -43,29 +63,136 @@ def _cache_files(cache_dir, key):
     return sorted(found)
 
 
-def _read_cached(cache_dir, key, count):
-    for stored, path in _cache_files(cache_dir, key):
-        if stored >= count:
-            with np.load(path) as data:
-                return data["values"], data["vectors"]
+def _checksum(key, values, vectors):
+    """sha256 hex digest of the key and of each array's dtype, shape and bytes."""
+    digest = hashlib.sha256(key.encode())
+    for array in (values, vectors):
+        array = np.ascontiguousarray(array)
+        digest.update(f"{array.dtype.str}{array.shape}".encode())
+        digest.update(array)
+    return digest.hexdigest()
+
+
+def _pencil(mesh):
+    """(used, L, mass) on the referenced vertices ``used``: L scipy CSR, mass (|used|,), in the mesh's dtype.
+
+    Unreferenced vertices have no mass and no row: the eigenproblem is posed on the others.
+    """
+    mass = mesh.vertex_areas.detach().cpu().numpy()
+    used = np.flatnonzero(mass > 0)
+    return used, to_scipy(cotan_laplacian(mesh))[used][:, used], mass[used]
+
+
+def _eigenpair_fault(mesh, values, vectors):
+    """None if (values (n,), vectors (|V|, n)) solve L φ = λ A_V φ of ``mesh``, else what is wrong.
+
+    Two errors, the largest over the pairs, against √eps of the mesh's dtype (the dtype of the
+    solve): the backward error ‖L φ_k − λ_k A_V φ_k‖ / ((‖L‖ + |λ_k| ‖A_V‖) ‖φ_k‖), with ∞-norms
+    for the matrices, then |φ_kᵀ A_V φ_k − 1| (the vectors are A_V-normalized). A
+    backward-stable solve leaves a few rounding units whatever the mesh's size (≲ 1e-12 in
+    float64, ≲ 1e-6 in float32 on the shared meshes); vectors that are not eigenvectors leave
+    1e-2 … 1, since L amplifies their rough part.
+    """
+    if not (np.isfinite(values).all() and np.isfinite(vectors).all()):
+        return "holds NaN or inf values"
+    tolerance = float(torch.finfo(mesh.dtype).eps) ** 0.5
+    used, L, mass = _pencil(mesh)
+    L, mass, phi = L.astype(np.float64), mass.astype(np.float64), vectors[used]
+    weighted = mass[:, None] * phi
+    residual = L @ phi - weighted * values
+    matrices = float(abs(L).sum(axis=1).max()) + np.abs(values) * float(mass.max())
+    scale = matrices * np.linalg.norm(phi, axis=0)
+    # A zero vector gives 0/0: NaN, which fails the comparison below.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        backward = float((np.linalg.norm(residual, axis=0) / scale).max())
+    if not backward <= tolerance:
+        return (f"does not hold the eigenpairs of this mesh: the relative residual "
+                f"‖L φ − λ A_V φ‖ is {backward:.1e} > {tolerance:.1e} (√eps of {mesh.dtype})")
+    normalization = float(np.abs((weighted * phi).sum(axis=0) - 1.0).max())
+    if not normalization <= tolerance:
+        return (f"does not hold the eigenpairs of this mesh: its vectors are not A_V-normalized "
+                f"(|φᵀ A_V φ − 1| = {normalization:.1e} > {tolerance:.1e}, √eps of {mesh.dtype})")
     return None
 
 
+def _read_entry(path, key):
+    """The values, vectors and checksum arrays of a cache file, or a str saying what is wrong with it.
+
+    Raises what reading a damaged file raises (:data:`_READ_ERRORS`). Never unpickles.
+    """
+    # Opened here, not by np.load: it leaves its own file open when the zip turns out bad.
+    with open(path, "rb") as stream:
+        data = np.load(stream, allow_pickle=False)
+        if isinstance(data, np.ndarray):
+            return "holds a single array, not an .npz archive"
+        with data:
+            missing = [name for name in _ARRAYS if name not in data.files]
+            if missing:
+                older = " (an older layout)" if {"values", "vectors"} <= set(data.files) else ""
+                return f"has no {' or '.join(sorted(missing))} array{older}"
+            stored_key = data["key"]
+            if stored_key.shape != () or stored_key.dtype.kind != "U" or str(stored_key) != key:
+                return f"holds the eigenpairs of another mesh (key {str(stored_key)[:40]}, this mesh's is {key})"
+            return data["values"], data["vectors"], data["checksum"]
+
+
+def _verified(path, mesh, key, count):
+    """The (values (count,), vectors (|V|, count)) of a cache file, or a str saying what is wrong with it.
+
+    Checked cheapest first: readable, all of :data:`_ARRAYS`, the key, shapes and dtype, the
+    checksum, then the eigenpairs themselves (:func:`_eigenpair_fault`).
+    """
+    try:
+        found = _read_entry(path, key)
+    except _READ_ERRORS as error:
+        return f"cannot be read ({type(error).__name__}: {error})"
+    if isinstance(found, str):
+        return found
+    values, vectors, checksum = found
+    if (values.dtype, values.shape, vectors.dtype, vectors.shape) != (
+            np.float64, (count,), np.float64, (mesh.n_vertices, count)):
+        return (f"holds arrays of the wrong shape or dtype (values {values.dtype} {values.shape}, vectors "
+                f"{vectors.dtype} {vectors.shape}; this mesh and file name need float64 ({count},) and "
+                f"({mesh.n_vertices}, {count}))")
+    if str(checksum) != _checksum(key, values, vectors):
+        return "fails its checksum (its arrays changed after it was written)"
+    fault = _eigenpair_fault(mesh, values, vectors)
+    return fault if fault is not None else (values, vectors)
+
+
+def _read_cached(cache_dir, mesh, key, count):
+    """(eigenpairs, path, bad): the smallest good file with at least ``count`` pairs and its path, or None, None.
+
+    ``bad`` lists the files found wrong on the way, as (path, what is wrong); they are removed
+    where the folder allows it, so that no later read trips on them again.
+    """
+    bad = []
+    for stored, path in _cache_files(cache_dir, key):
+        if stored < count:
+            continue
+        found = _verified(path, mesh, key, stored)
+        if not isinstance(found, str):
+            return found, path, bad
+        bad.append((path, found))
+        with contextlib.suppress(OSError):
+            path.unlink()
+    return None, None, bad
+
+
 def _write_cached(cache_dir, key, values, vectors):
-    """Write atomically: a temporary file in the same folder, then a rename."""
+    """Write the pairs as float64 with their key and checksum, atomically (a temporary file, then a rename)."""
     folder = Path(cache_dir)
     folder.mkdir(parents=True, exist_ok=True)
+    values, vectors = np.asarray(values, dtype=np.float64), np.asarray(vectors, dtype=np.float64)
     with atomic_open(folder / f"lb-eigenpairs-{key}-{len(values)}.npz", "wb") as stream:
-        np.savez(stream, values=values, vectors=vectors)
+        np.savez(stream, values=values, vectors=vectors, key=np.array(key),
+                 checksum=np.array(_checksum(key, values, vectors)))
 
 
 def _solve_eigenpairs(mesh, count):
-    """(values (count,), vectors (|V|, count)) as float64 numpy arrays, ascending."""
-    mass = mesh.vertex_areas.detach().cpu().numpy()
-    # Unreferenced vertices have no mass and no row: solve on the others, embed zeros.
-    used = np.flatnonzero(mass > 0)
-    L = to_scipy(cotan_laplacian(mesh))[used][:, used]
-    M = scipy.sparse.diags(mass[used])
+    """(values (count,), vectors (|V|, count)) as numpy arrays (values in the mesh's dtype), ascending."""
+    used, L, mass = _pencil(mesh)
+    M = scipy.sparse.diags(mass)
     # Shift slightly below 0 so the factorisation of L − σM is non-singular.
     sigma = -1e-8 * float(L.diagonal().max() / mass.max())
     # A fixed start vector makes the result reproducible (ARPACK starts at random).
@@ -80,6 +207,29 @@ def _solve_eigenpairs(mesh, count):
     return values[order], vectors[:, order]
 
 
+def _disk_eigenpairs(mesh, count, cache_dir):
+    """:func:`_solve_eigenpairs` through the disk cache in ``cache_dir``, warning once per bad file or folder."""
+    key = mesh_hash(mesh)
+    stored, source, bad = _read_cached(cache_dir, mesh, key, count)
+    unwritable = None
+    if stored is None:
+        stored = _solve_eigenpairs(mesh, count)
+        try:
+            _write_cached(cache_dir, key, *stored)
+        except OSError as error:
+            folder = Path(cache_dir)
+            unwritable = "it is a file, not a folder" if folder.exists() and not folder.is_dir() else (
+                error.strerror or str(error))
+    outcome = (f"read {source.name} instead" if source is not None else
+               "solved again; not replaced" if unwritable else "solved again and replaced")
+    for path, fault in bad:
+        warnings.warn(f"eigenpair cache file {path} {fault}; {outcome}", CacheWarning, stacklevel=3)
+    if unwritable:
+        warnings.warn(f"the eigenpair cache {cache_dir} cannot be written ({unwritable}): "
+                      "the eigenpairs are computed without it", CacheWarning, stacklevel=3)
+    return stored
+
+
 def laplace_beltrami_eigenpairs(mesh, k, *, cache_dir=None):
     """The k+1 smallest eigenpairs of L φ = λ A_V φ (the first is the constant).
 
@@ -92,6 +242,9 @@ def laplace_beltrami_eigenpairs(mesh, k, *, cache_dir=None):
         Also keep the eigenpairs on disk in this folder (created if missing), keyed by a
         hash of the vertices and faces (:func:`mesh_hash`): a later run on the same mesh
         reads them instead of solving. Off by default; files are written whole or not at all.
+        A file is used only if it holds this key, matches its checksum and solves the
+        eigenproblem to rounding; otherwise it is solved again and replaced. A folder that
+        cannot be created or written is not used. Both give a :class:`CacheWarning`.
 
     Returns
     -------
@@ -103,13 +256,10 @@ def laplace_beltrami_eigenpairs(mesh, k, *, cache_dir=None):
         raise ValueError(f"k must be between 1 and |V| - 2 = {mesh.n_vertices - 2}, got {k}")
     cached = mesh.cache.peek("lb_eigenpairs")
     if cached is None or cached[0].shape[0] < k + 1:
-        key = None if cache_dir is None else mesh_hash(mesh)
-        stored = None if key is None else _read_cached(cache_dir, key, k + 1)
-        if stored is None:
-            stored = _solve_eigenpairs(mesh, k + 1)
-            if key is not None:
-                _write_cached(cache_dir, key, *stored)
-        values, vectors = stored
+        if cache_dir is None:
+            values, vectors = _solve_eigenpairs(mesh, k + 1)
+        else:
+            values, vectors = _disk_eigenpairs(mesh, k + 1, cache_dir)
         cached = (
             torch.from_numpy(values).to(mesh.device, mesh.dtype),
             torch.from_numpy(vectors).to(mesh.device, mesh.dtype),
