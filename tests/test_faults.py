@@ -1,5 +1,6 @@
 """Faults a careful user meets: file names, interrupted writes, malformed files, numbers at the
 edge of a dtype, and inputs that look like other inputs. Each case names what it must give."""
+import math
 import os
 import signal
 import subprocess
@@ -276,3 +277,26 @@ def test_a_mesh_pickles_without_its_cache_whatever_the_cache_holds(tmp_path):
         loaded = torch.load(tmp_path / "mesh.pt")
     assert loaded.vertices.equal(mesh.vertices) and loaded.faces.equal(mesh.faces)
     torch.testing.assert_close(geodesic_distance(loaded, 0, method="heat"), geodesic_distance(mesh, 0, method="heat"))
+
+
+# ----------------------------------------------------------------- aliasing
+@pytest.mark.parametrize("scheme", ["thesis", "stable", "auto"])
+def test_an_out_buffer_holding_the_mesh_vertices_is_refused_and_the_mesh_kept(scheme):
+    sphere = meshes.icosphere(1)
+    buffer = torch.zeros(3, sphere.n_vertices, 3, dtype=torch.float64)
+    buffer[1] = sphere.vertices
+    mesh = TriMesh(buffer[1], sphere.faces)  # the mesh's vertices are a slice of the buffer
+    before = mesh.vertices.clone()
+    with pytest.raises(ValueError, match="out shares memory with the mesh's vertices"):
+        flowlines(mesh, random_tangent_field(mesh), 0.1, 3, out=buffer, scheme=scheme)
+    assert mesh.vertices.equal(before)
+
+
+def test_an_infinite_memory_limit_means_no_limit():
+    from torchflow.expm.memory import check_solve_memory
+
+    A = torch.eye(50, dtype=torch.float64).to_sparse_csr()
+    B = torch.ones(50, 2, dtype=torch.float64)
+    check_solve_memory(50, 2, 4, torch.float64, torch.device("cpu"), method="krylov",
+                       options={"max_memory": float("inf")}, limit=float("inf"))
+    torch.testing.assert_close(torchflow.expm_multiply(A, B, 1.0, max_memory=float("inf")), math.e * B)

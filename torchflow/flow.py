@@ -30,6 +30,7 @@ from ._files import atomic_open
 from .expm import default_tol, expm_multiply
 from .expm.info import ExpmInfo
 from .expm.memory import check_solve_memory
+from .expm.problem import check_out
 from . import time_grid
 from .mesh import TriMesh
 from .operators import CovariantDerivative
@@ -254,6 +255,7 @@ def flowlines(
     elif sample_dtype is not None and out.dtype != sample_dtype:
         raise TypeError(f"out has dtype {out.dtype} but sample_dtype is {sample_dtype}; give one of them")
     check_scheme(scheme)
+    check_out(out, mesh.vertices, len(sample_times), False, inputs=[("the mesh's vertices", mesh.vertices)])
     if operator is not None and scheme == "stable":
         raise ValueError("operator builds the thesis's D_v, which scheme='stable' does not use: leave it out")
     solve_options = dict(method=method, tol=tol, out=out, **options)

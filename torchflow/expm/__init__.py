@@ -21,6 +21,7 @@ Gradients reach A's values (CSR: on its pattern), a dense A, B and a tensor t th
 
 How each is computed, and what it costs, is in docs/EXPM.md.
 """
+import functools
 import math
 import warnings
 
@@ -33,7 +34,7 @@ from .krylov import expm_multiply_krylov
 from .memory import SolveMemoryError, check_solve_memory
 from .method import Method
 from .ode import expm_multiply_ode
-from .problem import default_tol, make_problem
+from .problem import TOLERANCE_FLOOR_EPS, default_tol, make_problem, tolerance_floor
 from .structure import STRUCTURES, resolve_structure
 from .taylor import expm_multiply_taylor
 from .trajectory import Trajectory
@@ -106,7 +107,10 @@ def expm_multiply(
         max ‖exp(sA)‖ that propagates earlier errors (≤ 1 for contractive or skew A;
         larger for strongly non-normal A with a hump, where the error may exceed tol by
         that factor). ``"ode"`` maps tol to rtol = tol/100 and
-        atol = rtol·max|B| for its local error control.
+        atol = rtol·max|B| for its local error control. A tol below
+        :func:`tolerance_floor` (64ε: 7.6e-6 for float32 and complex64, 1.4e-14 for
+        float64 and complex128), which rounding alone exceeds, is raised to it with an
+        :class:`ExpmToleranceWarning`.
     return_info : bool
         Also return an :class:`ExpmInfo` with the work done and the error estimate.
     out : tensor, optional
@@ -128,7 +132,8 @@ def expm_multiply(
     -------
     X : tensor
         (len(t), n, k) for a 1-D t and 2-D B, (len(t), n) for a 1-D t and 1-D B,
-        (n, k) / (n,) for a scalar t.
+        (n, k) / (n,) for a scalar t. A B with no entries (k = 0, or n = 0 with a 0 × 0 A)
+        has the empty result of that shape, with no products.
     info : ExpmInfo
         Only with ``return_info=True``. For ``"krylov"`` the reported
         ``error_estimate`` bounded the measured error on every case of the test suite
@@ -144,9 +149,18 @@ def expm_multiply(
     ValueError
         Unknown method, adjoint or structure; ``structure="skew-hermitian"`` with real A and B; ``adjoint="chebyshev"`` with a matrix-free A;
         non-square A; B not (n,) / (n, k); t not scalar/1-D or not strictly monotone;
-        NaN or inf in A, B or t; devices differ; n too large for ``"dense"``.
+        NaN or inf in A, B or t; devices differ; A, B or out a meta tensor; out sharing
+        memory with B or with a stored A; a matrix-free A whose first product is not of its
+        operand's shape, dtype and device; n too large for ``"dense"``.
     TypeError
         Unsupported type of A or B; integer or other unsupported dtypes; dtypes differ.
+
+    Warns
+    -----
+    ExpmToleranceWarning
+        tol was below :func:`tolerance_floor` and was raised to it.
+    ExpmOverflowWarning
+        The result has NaN or inf entries.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
@@ -164,19 +178,30 @@ def expm_multiply(
             "of values; a matrix-free operator takes adjoint='solver' (or 'auto')"
         )
     tolerance = default_tol(problem.dtype, tol)
+    if tol is not None and float(tol) < tolerance:
+        warnings.warn(
+            f"expm_multiply ({method}, {str(problem.dtype).replace('torch.', '')}): tol={float(tol):g} is below what "
+            f"this dtype can reach; solving at its floor {tolerance:.3g} ({TOLERANCE_FLOOR_EPS}·eps, "
+            "torchflow.expm.tolerance_floor) instead",
+            ExpmToleranceWarning,
+            stacklevel=2,
+        )
     if problem.dtype.is_complex and adjoint == "chebyshev":
         raise ValueError("adjoint='chebyshev' supports real A and B only; use adjoint='solver' (or 'auto')")
     chosen_method, chosen = METHODS[method], None
+    empty = not problem.B.numel()
     if method == "krylov":
         small = options.pop("small", "auto")
         if small not in ("auto", "krylov"):
             raise ValueError(f"small must be 'auto' or 'krylov', got {small!r}")
-        chosen = preferred(problem, tolerance) if small == "auto" and not options else None
+        chosen = preferred(problem, tolerance) if small == "auto" and not options and not empty else None
         if chosen is not None:
             chosen_method = METHODS["dense"]
         else:
             # Resolved once here: the adjoint's solves on Aᴴ (= ±A) take the same structure.
             options["structure"] = resolve_structure(problem.operator, structure)
+    if empty:
+        chosen_method = Method(method, functools.partial(_solve_empty, method))
     if requires_grad(problem, t):
         if out is not None:
             raise ValueError("out= cannot be used when A, B or t require grad (the result would not be differentiable)")
@@ -203,11 +228,25 @@ def expm_multiply(
     return (result, info) if return_info else result
 
 
+def _solve_empty(name, problem, tol, **options):
+    """Method ``name``'s solve of a B with no entries (no columns, or no rows with a 0 × 0 A):
+    the empty result, no products.
+
+    The same for every method, whose step and norm logic would reduce over empty blocks.
+    """
+    estimates = torch.zeros(len(problem.times), dtype=torch.float64)
+    return problem.new_result(), ExpmInfo(name, tol, error_estimate=0.0, error_estimates=estimates)
+
+
 class ExpmOverflowWarning(RuntimeWarning):
     """exp(tA)B overflowed: the result holds NaN or inf entries."""
 
 
+class ExpmToleranceWarning(UserWarning):
+    """The tolerance asked for is below what the dtype can reach (:func:`tolerance_floor`); the floor was used."""
+
+
 __all__ = [
-    "METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "ExpmOverflowWarning", "Method", "SolveMemoryError", "default_tol",
-    "expm_multiply", "release_workspace",
+    "METHODS", "MAX_DENSE_SIZE", "ExpmInfo", "ExpmOverflowWarning", "ExpmToleranceWarning", "Method",
+    "SolveMemoryError", "default_tol", "expm_multiply", "release_workspace", "tolerance_floor",
 ]

@@ -70,13 +70,18 @@ class Arnoldi:
         Number of columns.
     buffer : 1-D tensor of at least (m_max + 1)·n·k elements, optional
         Storage for the basis (see :mod:`.workspace`); a new one by default.
+    unit : float
+        A power of two u (:attr:`~.problem.Problem.time_unit`): the blocks are formed as
+        (uA)V_j, whose norms stay in the float range where those of A V_j would not
+        (‖A‖ = 1e200 with t = 1e-200); H is kept in A's units (divided by u, exactly).
 
     The breakdown threshold is relative to the largest Hessenberg entry seen so far, a
     lower estimate of ‖A‖ that costs no pass over A.
     """
 
-    def __init__(self, operator, m_max, k, buffer=None):
+    def __init__(self, operator, m_max, k, buffer=None, unit=1.0):
         self.operator = operator
+        self.unit = unit
         self.dtype = operator.dtype
         self.m_max, self.n, self.k = m_max, operator.n, k
         shape = (m_max + 1, operator.n, k)
@@ -90,7 +95,7 @@ class Arnoldi:
 
     def like(self, buffer, m_max=None):
         """A new recurrence of this kind on the same operator and sizes (or ``m_max``), in ``buffer``."""
-        return Arnoldi(self.operator, self.m_max if m_max is None else m_max, self.k, buffer)
+        return Arnoldi(self.operator, self.m_max if m_max is None else m_max, self.k, buffer, self.unit)
 
     def moved(self, m_max, buffer):
         """This recurrence as it stands, its blocks copied into ``buffer``, with room for ``m_max``.
@@ -178,6 +183,8 @@ class Arnoldi:
         j = self.size
         n, k = self.V.shape[1:]
         w = self.operator.matmul_into(self.V[j], self.V[j + 1])
+        if self.unit != 1.0:
+            w.mul_(self.unit)
         first = 0 if window is None else max(0, j + 1 - window)
         basis = self.V[first:j + 1].view(j + 1 - first, n * k)
         flat = w.view(n * k)
@@ -194,8 +201,9 @@ class Arnoldi:
         if window is None and j + 1 == n:
             self.broken = torch.ones_like(self.broken)
         norm = torch.where(self.broken, 0.0, norm)
-        self.H[first:j + 1, j] = coefficients
-        self.H[j + 1, j] = norm
+        # scale_seen and the breakdown test stay in the units of uA, H is in A's.
+        self.H[first:j + 1, j] = coefficients if self.unit == 1.0 else coefficients / self.unit
+        self.H[j + 1, j] = norm if self.unit == 1.0 else norm / self.unit
         inverse = torch.where(self.broken, 0.0, 1 / norm.clamp_min(torch.finfo(torch.float64).tiny))
         w.mul_(inverse.to(self.dtype))
         self.size = j + 1
@@ -412,9 +420,9 @@ def expm_multiply_krylov(
     if lanczos:
         from .lanczos import Lanczos  # lanczos imports this module
 
-        recurrence = functools.partial(Lanczos, structure=structure)
+        recurrence = functools.partial(Lanczos, structure=structure, unit=problem.time_unit)
     else:
-        recurrence = Arnoldi
+        recurrence = functools.partial(Arnoldi, unit=problem.time_unit)
     full = orth == "full" or (orth == "auto" and n <= FULL_BELOW)
     if m_max is None:
         m_max = n if n <= FULL_BELOW else 32 if full else 128
@@ -536,7 +544,8 @@ class _Stepper:
             X, dropped = self._combine(coefficients, reference, result, outputs)
             self.info.accepted_steps += 1
             self.info.krylov_sizes.append(m)
-            rounding = cancellation + _EPS64 * step * arnoldi.hessenberg_norm() * mass * self.spread
+            # step·‖H‖₁ first: ε₆₄·step alone is subnormal for steps below 1e-292.
+            rounding = cancellation + _EPS64 * (step * arnoldi.hessenberg_norm()) * mass * self.spread
             accumulated = accumulated + local_error + rounding + dropped
             reference = torch.maximum(reference, column_norms(X))
             estimates[outputs] = float((accumulated / torch.where(reference > 0, reference, 1.0)).max())

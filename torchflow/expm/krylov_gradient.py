@@ -9,6 +9,8 @@ coefficient vectors follow c(σ) = exp(s(σ − a)H) c(a) and d(σ) = exp(s(b �
 (Van Loan), and ∂A += s Σ_i (Σ_l M_li W_l) V_iᵀ: one small exponential per piece, one
 GEMM per λ basis and one sampled product per forward step.
 """
+import math
+
 import torch
 
 from . import workspace
@@ -16,6 +18,9 @@ from .matrix_exponential import matrix_exp, matrix_exp_column
 
 # Basis blocks per sampled product when a forward step's ∂A is formed.
 FLUSH_BLOCKS = 24
+# Van Loan's corner (b − a)·d(b) c(a)ᵀ is scaled down to the size of the diagonal blocks
+# once it exceeds them by this factor (see KrylovIntegral.add_lambda_step).
+_CORNER_RATIO = 2.0**16
 
 
 class KrylovIntegral:
@@ -44,11 +49,15 @@ class KrylovIntegral:
             c = forward.coefficients(sign, a - forward.start)
             d = matrix_exp_column(sign * (anchor - b - start) * H) * beta
             size, lam_size = len(c), len(d)
+            corner = torch.outer(d, c.conj())
+            factor = _corner_factor(b - a, corner, H, forward.H)
             block = c.new_zeros((lam_size + size, lam_size + size))
             block[:lam_size, :lam_size] = sign * H
-            block[:lam_size, lam_size:] = torch.outer(d, c.conj())
+            block[:lam_size, lam_size:] = corner if factor == 1.0 else corner / factor
             block[lam_size:, lam_size:] = sign * forward.H.mH
             integral = matrix_exp((b - a) * block)[:lam_size, lam_size:]
+            if factor != 1.0:
+                integral = integral * factor
             if number not in self.accumulated:
                 self.accumulated[number] = StepAccumulator(W, size)
             self.accumulated[number].add(W, integral, self.drop)
@@ -85,6 +94,24 @@ class KrylovIntegral:
 
     def finish(self):
         self._flush(lambda step: True)
+
+
+def _corner_factor(length, corner, H, forward_H):
+    """The power of two by which Van Loan's corner is divided before the exponential (1.0: none).
+
+    M is linear in the corner, so M(E) = γ M(E/γ) exactly for γ a power of two. The
+    exponential's scaling comes from the block's norm: a corner (b − a)|d cᵀ| far above
+    the diagonal blocks (b − a)‖H‖ (‖A‖ = 1e-200 at t = 1e200: a corner of 1e200 beside
+    blocks of order 1) scales them below ε of the identity, and the squarings then lose
+    them. Scaled to their size, the corner costs no squarings of its own.
+    """
+    size = length * float(corner.abs().max())
+    if not size > _CORNER_RATIO:
+        return 1.0
+    diagonal = max(1.0, length * float(H.abs().sum(0).max()), length * float(forward_H.abs().sum(0).max()))
+    if not size > _CORNER_RATIO * diagonal:
+        return 1.0
+    return math.ldexp(1.0, min(math.frexp(size / diagonal)[1], 1023))
 
 
 class StepAccumulator:

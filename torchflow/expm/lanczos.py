@@ -59,8 +59,9 @@ class Lanczos(Arnoldi):
     operator : Operator
         A, Hermitian or skew-Hermitian (not checked here: see :mod:`.structure`). A
         skew-Hermitian A must be complex (M = iA is).
-    m_max, k, buffer
-        As for :class:`~.krylov.Arnoldi`.
+    m_max, k, buffer, unit
+        As for :class:`~.krylov.Arnoldi` (α_j, β_j are kept in A's units, the recurrence
+        runs on u·M).
     structure : {"hermitian", "skew-hermitian"}
 
     ``H`` is H_m = c T_m (dense, written from α, β when read: by the stepper once per
@@ -68,13 +69,13 @@ class Lanczos(Arnoldi):
     T_m per basis size.
     """
 
-    def __init__(self, operator, m_max, k, buffer=None, structure="hermitian"):
+    def __init__(self, operator, m_max, k, buffer=None, structure="hermitian", unit=1.0):
         if structure not in STRUCTURES:
             raise ValueError(f"Lanczos structure must be one of {STRUCTURES}, got {structure!r}")
         if structure == "skew-hermitian" and not operator.dtype.is_complex:
             raise ValueError("the Lanczos recurrence of a skew-Hermitian A needs complex blocks (M = iA is complex)")
         self.alphas, self.betas, self._written, self.size = [], [], 0, 0
-        super().__init__(operator, m_max, k, buffer)
+        super().__init__(operator, m_max, k, buffer, unit)
         self.structure = structure
         self.factor = 1.0 if structure == "hermitian" else -1j
         self.product = operator if structure == "hermitian" else operator.rotated()
@@ -87,7 +88,7 @@ class Lanczos(Arnoldi):
         self._eigen = None
 
     def like(self, buffer, m_max=None):
-        return Lanczos(self.operator, self.m_max if m_max is None else m_max, self.k, buffer, self.structure)
+        return Lanczos(self.operator, self.m_max if m_max is None else m_max, self.k, buffer, self.structure, self.unit)
 
     def _continue_from(self, other):
         # H is written from α and β when read (from column 0: nothing written here yet).
@@ -142,12 +143,16 @@ class Lanczos(Arnoldi):
         self._eigen = None
         self.product.matmul_into(self.blocks[j], self.blocks[j + 1])
         flat = self.rows[j + 1]
+        unit = self.unit
+        if unit != 1.0:
+            flat.mul_(unit)
+        # α and the norm below in the units of uM; the lists keep M's (divided by u, exactly).
         alpha = float(torch.dot(self._real_dual(j), flat))
         # Two axpys with the scalars as they are (torch splits each over the threads; one
         # addmv over the two blocks runs on one, and needs its coefficients as a tensor).
         flat.add_(self.rows[j], alpha=-alpha)
         if j:
-            flat.add_(self.rows[j - 1], alpha=-self.betas[j - 1])
+            flat.add_(self.rows[j - 1], alpha=-self.betas[j - 1] * unit)
         if window is None:
             # Hermitian products (complex blocks): the rounding has components along i·V_i too.
             n, k = self.V.shape[1:]
@@ -162,8 +167,8 @@ class Lanczos(Arnoldi):
             self.broken = True
         if self.broken:
             norm = 0.0
-        self.alphas.append(alpha)
-        self.betas.append(norm)
+        self.alphas.append(alpha / unit)
+        self.betas.append(norm / unit)
         flat.mul_(0.0 if self.broken else 1 / norm)
         self.size = j + 1
 

@@ -57,6 +57,7 @@ class Operator:
         self.promoted_values = None
         self._product_matrix = None
         self._norm1 = None
+        self._output_checked = False
 
     @property
     def product_matrix(self):
@@ -86,7 +87,11 @@ class Operator:
         return self.product_matrix @ X
 
     def _apply(self, X):
-        return self.A.matmul(X) if hasattr(self.A, "matmul") else self.A @ X
+        product = self.A.matmul(X) if hasattr(self.A, "matmul") else self.A @ X
+        if not self._output_checked:
+            _check_product(X, product)
+            self._output_checked = True
+        return product
 
     def promote(self, dtype):
         """Make A act in the complex ``dtype`` (differentiably for stored A).
@@ -161,20 +166,27 @@ class Operator:
         return self._norm1
 
     def shifted_norm1(self, shift):
-        """‖A − shift·I‖₁ (max column sum of |entries|) as a 0-d tensor, None if matrix-free."""
+        """‖A − shift·I‖₁ (max column sum of |entries|) as a 0-d float64 tensor, None if matrix-free.
+
+        Summed in float64: float32 entries near their largest value (1e37, with t = 1e-37)
+        have column sums beyond float32's range.
+        """
         if self.kind == "dense":
             shifted = self.A if shift == 0 else self.A - shift * torch.eye(self.n, dtype=self.A.dtype, device=self.A.device)
-            return shifted.abs().sum(0).max()
+            if not self.n:
+                return torch.zeros((), dtype=torch.float64, device=self.A.device)
+            return shifted.abs().sum(0, dtype=torch.float64).max()
         if self.kind == "sparse":
             rows, cols, values = self._coordinates()
             on_diagonal = rows == cols
             shifted = torch.where(on_diagonal, values - shift, values).abs()
-            column_sums = torch.zeros(self.n, dtype=shifted.dtype, device=values.device)
-            column_sums.index_add_(0, cols, shifted)
-            # Columns without a stored diagonal entry still carry |shift| on it.
+            column_sums = torch.zeros(self.n, dtype=torch.float64, device=values.device)
+            column_sums.index_add_(0, cols, shifted.to(torch.float64))
+            # Columns without a stored diagonal entry still carry |shift| on it (a float64
+            # tensor: a Python float beside the scalar 0.0 would be made a float32 one).
             has_diagonal = torch.zeros(self.n, dtype=torch.bool, device=values.device)
             has_diagonal[cols[on_diagonal]] = True
-            column_sums = column_sums + torch.where(has_diagonal, 0.0, float(abs(shift)))
+            column_sums = column_sums + torch.where(has_diagonal, 0.0, column_sums.new_tensor(float(abs(shift))))
             return column_sums.max() if self.n else column_sums.new_zeros(())
         return None
 
@@ -185,6 +197,27 @@ class Operator:
         if self.kind == "sparse":
             return self.A.to_dense()
         return self.matmul(torch.eye(self.n, dtype=self.dtype, device=self.device))
+
+
+def _check_product(X, product):
+    """A matrix-free A's product must be a tensor of X's shape, dtype and device (checked on its first product).
+
+    A product of another shape would be broadcast into the basis, or cast on the way,
+    without an error; the first product tells.
+    """
+    if not isinstance(product, torch.Tensor):
+        raise TypeError(
+            f"A (a matrix-free operator) returned a {type(product).__name__} from matmul; expected a torch.Tensor "
+            f"of shape {tuple(X.shape)}"
+        )
+    for what, got, expected in (("shape", tuple(product.shape), tuple(X.shape)), ("dtype", product.dtype, X.dtype),
+                                ("device", product.device, X.device)):
+        if got != expected:
+            raise ValueError(
+                f"A (a matrix-free operator) returned a product of {what} {got} for X of shape {tuple(X.shape)}, "
+                f"{X.dtype} on {X.device}; expected {expected}: A.matmul(X) must return A @ X, of X's shape, "
+                "dtype and device"
+            )
 
 
 class RotatedOperator:

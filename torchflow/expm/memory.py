@@ -78,6 +78,8 @@ def basis_size(m_max: int, n: int, k: int, dtype, device, max_memory="auto"):
     if max_memory == "auto":
         budget, source = _automatic_budget(dtype, device)
     elif isinstance(max_memory, (int, float)) and not isinstance(max_memory, bool) and max_memory > 0:
+        if math.isinf(max_memory):
+            return size, reason  # no limit
         budget, source = float(max_memory), "max_memory"
     else:
         raise ValueError(f"max_memory must be a positive number of bytes, 'auto' or None, got {max_memory!r}")

@@ -13,11 +13,20 @@ def _times_power_of_two(X, exponent):
     return X * 2.0**half * 2.0**(exponent - half)
 
 
+# Options of torchdiffeq's solvers that are times or lengths of time (scaled with the time unit).
+_TIME_OPTIONS = ("step_size", "first_step", "grid_points", "jump_t")
+
+
 def expm_multiply_ode(problem, tol, *, ode_method="dopri5", rtol=None, atol=None, ode_options=None):
     """X(t_i) by numerical integration of dX/dt = A X from X(0) = B.
 
     Each sweep (positive times, then negative ones) is one ``odeint`` call on the grid
-    [0, t_1, t_2, …] ordered away from 0.
+    [0, t_1, t_2, …] ordered away from 0. At extreme times the integration runs in the
+    problem's time unit u (:attr:`~.problem.Problem.time_unit`), dY/ds = (uA) Y with
+    s = t/u: torchdiffeq's step-size control has absolute constants (a first step of at
+    least 1e-6, norms compared with 1e-5 and 1e-15), and squares ‖A·X‖ to choose its first
+    step, which overflows at ‖A‖ = 1e200; time-valued ``ode_options`` (``step_size``,
+    ``first_step``, ``grid_points``, ``jump_t``) are given in t and converted.
 
     Parameters
     ----------
@@ -60,12 +69,21 @@ def expm_multiply_ode(problem, tol, *, ode_method="dopri5", rtol=None, atol=None
         atol = rtol * (largest if largest > 0 else 1.0)
     elif exponent:
         atol = math.ldexp(atol, exponent)  # the caller's atol, in the scaled units
+    unit = problem.time_unit
+
+    def rate(X):
+        # Not in place: a matrix-free A may return a tensor of its own.
+        return operator.matmul(X) if unit == 1.0 else operator.matmul(X) * unit
+
+    if unit != 1.0 and ode_options:
+        ode_options = {key: value / unit if key in _TIME_OPTIONS else value for key, value in ode_options.items()}
     result = problem.new_result()
     for sweep in problem.sweeps:
-        grid = torch.tensor([0.0] + [sweep.sign * x for x in sweep.times], dtype=B.dtype.to_real(), device=B.device)
+        grid = torch.tensor([0.0] + [sweep.sign * x / unit for x in sweep.times], dtype=B.dtype.to_real(),
+                            device=B.device)
         try:
             trajectory = odeint(
-                lambda _, X: operator.matmul(X), B, grid, rtol=rtol, atol=atol, method=ode_method, options=ode_options
+                lambda _, X: rate(X), B, grid, rtol=rtol, atol=atol, method=ode_method, options=ode_options
             )
         except AssertionError as error:
             # torchdiffeq signals a step-size underflow (a stiff or blowing-up flow) by assert.

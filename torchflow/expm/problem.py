@@ -10,6 +10,11 @@ at the known value X(0) = B.
 Complex A or B is accepted; a real operand meeting a complex one is promoted to the
 complex dtype of the pair (float32 with complex64, float64 with either complex dtype
 gives complex128), as scipy does. A sparse B is made dense once.
+
+Two rules every method shares live here: the smallest tolerance a dtype can be asked
+for (:func:`tolerance_floor`), and the time unit of a grid at extreme times
+(:attr:`Problem.time_unit`), in which ‖tA‖ rather than ‖A‖ sets the size of what a
+method computes.
 """
 import math
 import numbers
@@ -21,6 +26,18 @@ import torch
 from .linear_operator import Operator
 
 SUPPORTED_DTYPES = (torch.float32, torch.float64, torch.complex64, torch.complex128)
+
+#: The smallest tolerance, in units of the working precision's ε: 64ε (float32 and
+#: complex64 7.6e-6, below their default 1e-5; float64 and complex128 1.4e-14). The
+#: rounding of a solve alone is several ε (a product sums n terms, Krylov combines its
+#: basis, Taylor's terms cancel, the ODE method's local errors add up over its steps;
+#: against dense exponentials of 60 × 60 sparse A at ‖tA‖₁ = 4: 2–26ε for "krylov",
+#: "taylor" and "dense", 11–230ε for "ode"), so a smaller tol cannot be met, and
+#: chasing it costs without end (the ODE method's step control then resolves rounding).
+TOLERANCE_FLOOR_EPS = 64
+#: Grids whose largest |t| lies within 2^±FREE_TIME_EXPONENT run in the caller's time
+#: units (see :attr:`Problem.time_unit`).
+FREE_TIME_EXPONENT = 16
 
 
 @dataclass
@@ -52,6 +69,29 @@ class Problem:
     @property
     def dtype(self):
         return self.B.dtype
+
+    @property
+    def time_unit(self):
+        """The power of two u near max|t_i| in which a method may run, or 1.0 for moderate times.
+
+        exp(tA) = exp((t/u)(uA)): with times of order 1 the blocks a method forms are of
+        the size of ‖tA‖, not ‖A‖. At ‖A‖ = 1e200 and t = 1e-200 the squares in a norm of
+        A·V overflow (at ‖A‖ = 1e-200 and t = 1e200 they underflow), which a Krylov
+        recurrence reads as a breakdown and an ODE step control as a step of 0; in units
+        of u every such norm is of order ‖tA‖. Powers of two scale exactly. Where max|t| is within
+        2^±``FREE_TIME_EXPONENT``, ‖A‖ = ‖tA‖/|t| leaves no such room for any ‖tA‖ a
+        method can resolve, and the unit is 1 (no extra pass over the products).
+        """
+        longest = max(map(abs, self.times), default=0.0)
+        if longest == 0:
+            return 1.0
+        exponent = math.frexp(longest)[1]  # longest in [2^(e-1), 2^e)
+        if abs(exponent) <= FREE_TIME_EXPONENT:
+            return 1.0
+        # u and 1/u must be normal numbers of the working dtype (float32: |e| ≤ 125).
+        limits = torch.finfo(self.dtype)
+        bound = min(-math.frexp(limits.tiny)[1], math.frexp(limits.max)[1] - 1) - 1
+        return math.ldexp(1.0, max(-bound, min(bound, exponent)))
 
     def new_result(self):
         """(len(t), n, k) output buffer with X(0) = B already written where t_i = 0.
@@ -157,12 +197,35 @@ def _sweeps(times):
     return sweeps, [i for i, x in enumerate(times) if x == 0]
 
 
-def check_out(out, B, n_times, scalar_time):
-    """``out`` must be a contiguous tensor of the result's shape, on B's device, of a float dtype no wider than B's."""
+def check_out(out, B, n_times, scalar_time, inputs=()):
+    """``out`` must be a contiguous tensor of the result's shape, on B's device, of a float dtype no wider than B's,
+    and share no memory with B or with the tensors of ``inputs``.
+
+    Parameters
+    ----------
+    out : tensor or None
+    B : tensor
+        The caller's B, as given (not a promoted or densified copy: its memory is what
+        the result must not overwrite); a sparse B's index and value tensors count.
+    n_times : int
+    scalar_time : bool
+    inputs : sequence of (name, tensor or object)
+        Further inputs the solve reads while it writes ``out`` (A: a dense or sparse
+        tensor; other objects are not inspected), checked before B and named in the
+        error: a caller whose B is its own input (the mesh's vertices of a flowline) may
+        give it here under its own name.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Not a dense tensor, wrong shape, dtype or device, not contiguous, requires grad,
+        a meta tensor, or memory shared with B or an input (their bytes overlap).
+    """
     if out is None:
         return None
     if not isinstance(out, torch.Tensor) or out.layout != torch.strided:
         raise TypeError(f"out must be a dense torch.Tensor, got {type(out).__name__}")
+    _check_not_meta("out", out)
     expected = tuple(B.shape) if scalar_time else (n_times,) + tuple(B.shape)
     if tuple(out.shape) != expected:
         raise ValueError(f"out must have the result's shape {expected}, got {tuple(out.shape)}")
@@ -174,14 +237,66 @@ def check_out(out, B, n_times, scalar_time):
         raise ValueError("out must be contiguous")
     if out.requires_grad:
         raise ValueError("out= cannot be used with tensors that require grad (the result would not be differentiable)")
+    span = _byte_span(out)
+    for name, value in tuple(inputs) + (("B", B),):
+        if span is not None and any(_overlap(span, _byte_span(part)) for part in _stored_tensors(value)):
+            raise ValueError(
+                f"out shares memory with {name}: the result would overwrite {name} while the solve still reads it; "
+                "pass a separate buffer"
+            )
     return out
+
+
+def _stored_tensors(value):
+    """The strided tensors that hold a dense or sparse tensor's data (none for other objects)."""
+    if not isinstance(value, torch.Tensor) or value.is_meta:
+        return []
+    if value.layout == torch.strided:
+        return [value]
+    if value.layout == torch.sparse_coo:
+        return [value._indices(), value._values()]
+    if value.layout in (torch.sparse_csr, torch.sparse_bsr):
+        return [value.crow_indices(), value.col_indices(), value.values()]
+    if value.layout in (torch.sparse_csc, torch.sparse_bsc):
+        return [value.ccol_indices(), value.row_indices(), value.values()]
+    return []
+
+
+def _byte_span(tensor):
+    """[first, stop) addresses of the bytes a strided tensor's elements lie in, or None if it has none.
+
+    From its storage's address, its offset and strides: a tensor whose elements interleave
+    with another's (columns of one buffer) counts as overlapping it.
+    """
+    if tensor.numel() == 0:
+        return None
+    size = tensor.element_size()
+    first = tensor.untyped_storage().data_ptr() + tensor.storage_offset() * size
+    reach = sum((length - 1) * abs(stride) for length, stride in zip(tensor.shape, tensor.stride()))
+    return first, first + (reach + 1) * size
+
+
+def _overlap(span, other):
+    return span is not None and other is not None and span[0] < other[1] and other[0] < span[1]
+
+
+def _check_not_meta(name, value):
+    """A meta tensor has a shape but no values: nothing can be computed from it."""
+    if isinstance(value, torch.Tensor) and value.is_meta:
+        raise ValueError(
+            f"{name} is a meta tensor (shape and dtype only, no values): expm_multiply needs its values; "
+            "pass it on a real device (e.g. cpu or cuda)"
+        )
 
 
 def make_problem(A, B, t, out=None):
     """Validate the inputs of :func:`expm_multiply` and return a :class:`Problem`."""
+    _check_not_meta("A", A)
+    given_A, given_B = A, B  # what ``out`` must not overlap (A becomes CSR, B dense or promoted)
     operator = Operator(A)
     if not isinstance(B, torch.Tensor):
         raise TypeError(f"B must be a torch.Tensor, got {type(B).__name__}")
+    _check_not_meta("B", B)
     if B.layout in (torch.sparse_coo, torch.sparse_csr, torch.sparse_csc, torch.sparse_bsr, torch.sparse_bsc):
         B = B.to_dense()  # the result is dense anyway (as in scipy): one conversion
     elif B.layout != torch.strided:
@@ -207,7 +322,7 @@ def make_problem(A, B, t, out=None):
     _check_finite("A", operator.values())
     _check_finite("B", B)
     times, scalar = _time_grid(t, B.dtype, B.device)
-    out = check_out(out, B, len(times), scalar)
+    out = check_out(out, B, len(times), scalar, inputs=[("B", given_B), ("A", given_A)])
     sweeps, zero_indices = _sweeps(times)
     vector_B = B.ndim == 1
     matrix_B = B.unsqueeze(1) if vector_B else B
@@ -223,11 +338,24 @@ def trusted_problem(operator, B, times):
     return Problem(operator, B, list(times), sweeps, zero_indices, False, False)
 
 
+def tolerance_floor(dtype):
+    """The smallest tolerance a solve in ``dtype`` is run at: ``TOLERANCE_FLOOR_EPS`` · ε (float).
+
+    float32 and complex64: 7.6e-6; float64 and complex128: 1.4e-14 (complex dtypes have
+    the ε of their parts).
+    """
+    return TOLERANCE_FLOOR_EPS * torch.finfo(dtype).eps
+
+
 def default_tol(dtype, tol: Optional[float]):
-    """The documented per-dtype default, or a checked user value."""
+    """The documented per-dtype default, or a checked user value, at least :func:`tolerance_floor`.
+
+    A smaller value is raised to the floor silently here; :func:`~torchflow.expm.expm_multiply`
+    warns (:class:`~torchflow.expm.ExpmToleranceWarning`) when it does so.
+    """
     if tol is None:
         return 1e-8 if dtype in (torch.float64, torch.complex128) else 1e-5
     tol = float(tol)
     if not (tol > 0 and math.isfinite(tol)):
         raise ValueError(f"tol must be a positive finite float, got {tol}")
-    return tol
+    return max(tol, tolerance_floor(dtype))

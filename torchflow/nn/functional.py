@@ -30,7 +30,7 @@ from typing import List
 import torch
 
 from .. import time_grid
-from ..expm import default_tol, expm_multiply
+from ..expm import default_tol, expm_multiply, tolerance_floor
 from ..mesh import TriMesh
 from ..operators import CovariantDerivative, StableDerivative, csr_tensor
 from ..schemes import SchemeChoice, SchemeWarning, check_scheme, range_certificate, stable_flow
@@ -257,7 +257,7 @@ def _solve(pieces, times, method, tol, batch):
     # The scales are constants (exact for a linear map), so they carry no gradient.
     scales = [torch.linalg.vector_norm(X.detach(), dim=0).clamp_min(torch.finfo(X.dtype).tiny) for _, X in pieces]
     X = torch.cat([X / scale for (_, X), scale in zip(pieces, scales)])
-    tolerance = default_tol(X.dtype, tol) / math.sqrt(len(pieces))
+    tolerance = max(default_tol(X.dtype, tol) / math.sqrt(len(pieces)), tolerance_floor(X.dtype))
     out = expm_multiply(D, X, times, method=method, tol=tolerance)
     sizes = [D.shape[0] for D, _ in pieces]
     return [part * scale for part, scale in zip(torch.split(out, sizes, dim=1), scales)]
