@@ -28,7 +28,7 @@ setup(
         "viz": VIZ,
         # Exact geodesics (torchflow.geodesic method="exact"; the locality experiment's default).
         "exact": ["tvb-gdist>=2.1"],
-        "dev": VIZ + ["pytest>=7", "tvb-gdist>=2.1"],
+        "dev": VIZ + ["pytest>=7", "tvb-gdist>=2.1", "hypothesis>=6"],
     },
     entry_points={"console_scripts": ["torchflow=torchflow.cli:entry"]},
 )

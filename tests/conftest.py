@@ -1,7 +1,22 @@
+import os
+import tempfile
+from datetime import timedelta
+
 import pytest
 import torch
+from hypothesis import settings
 
 from helpers import bumpy_sphere
+
+# Hypothesis profiles (tests/test_fuzz.py): "default" is small and reproducible for every run,
+# "nightly" explores afresh; pick one with TORCHFLOW_HYPOTHESIS_PROFILE. database=None in both,
+# so that no example database is written into the checkout, and hypothesis's own caches (constants
+# of the source, unicode tables) go to the temporary folder unless HYPOTHESIS_STORAGE_DIRECTORY says.
+os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY", os.path.join(tempfile.gettempdir(), "torchflow-hypothesis"))
+_EXAMPLE_DEADLINE = timedelta(seconds=5)
+settings.register_profile("default", max_examples=25, derandomize=True, database=None, deadline=_EXAMPLE_DEADLINE)
+settings.register_profile("nightly", max_examples=500, database=None, deadline=_EXAMPLE_DEADLINE)
+settings.load_profile(os.environ.get("TORCHFLOW_HYPOTHESIS_PROFILE", "default"))
 
 
 @pytest.fixture(scope="module")

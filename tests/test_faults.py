@@ -300,3 +300,55 @@ def test_an_infinite_memory_limit_means_no_limit():
     check_solve_memory(50, 2, 4, torch.float64, torch.device("cpu"), method="krylov",
                        options={"max_memory": float("inf")}, limit=float("inf"))
     torch.testing.assert_close(torchflow.expm_multiply(A, B, 1.0, max_memory=float("inf")), math.e * B)
+
+
+# ----------------------------------------------------------------- work without end is refused
+ROTATION = torch.tensor([[0.0, 1.0], [-1.0, 0.0]], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("A, t, method, message", [
+    (ROTATION, 1e30, "taylor", "substeps"),
+    (ROTATION, 1e308, "taylor", "beyond what method='taylor'"),
+    (ROTATION, 1e308, "dense", "beyond floating point"),
+    (-torch.eye(2, dtype=torch.float64), 1e6, "ode", "explicit integrator"),
+    (torch.eye(2, dtype=torch.float64), 10**309, "krylov", "t must be finite"),
+])
+def test_a_product_t_norm_beyond_what_a_method_can_take_is_a_value_error(A, t, method, message):
+    with pytest.raises(ValueError, match=message):
+        torchflow.expm_multiply(A, torch.ones(2, dtype=torch.float64), t, method=method)
+
+
+@pytest.mark.parametrize("t, n, error, message", [
+    (0.3, math.inf, TypeError, "n must be an integer"),
+    (1e308, None, ValueError, "give n"),
+    (10**309, 2, ValueError, "t must be finite"),
+])
+def test_grids_no_machine_could_hold_are_refused(t, n, error, message):
+    mesh = meshes.icosphere(0)
+    with pytest.raises(error, match=message):
+        flowlines(mesh, random_tangent_field(mesh), t, n)
+
+
+def test_a_time_beyond_a_float32_mesh_range_is_refused():
+    mesh = meshes.icosphere(1).to(dtype=torch.float32)
+    with pytest.raises(ValueError, match="beyond the range of the mesh's torch.float32"):
+        flowlines(mesh, random_tangent_field(mesh), 1e308, 2)
+
+
+def test_the_longest_name_a_folder_holds_can_be_saved(tmp_path, small_flow):
+    name = "x" * (255 - len(".npz")) + ".npz"
+    small_flow.save(tmp_path / name)
+    assert os.listdir(tmp_path) == [name]
+
+
+@pytest.mark.parametrize("layout", ["coo", "csr"])
+def test_sparse_fields_and_seeds_are_refused_in_words(layout):
+    mesh = meshes.icosphere(0)
+    v = random_tangent_field(mesh)
+    sparse = (lambda x: x.to_sparse()) if layout == "coo" else (lambda x: x.to_sparse_csr())
+    with pytest.raises(TypeError, match="dense tensor"):
+        flowlines(mesh, sparse(v), 0.1, 2)
+    with pytest.raises(TypeError, match="dense tensor"):
+        torchflow.trace(mesh, sparse(v), [0])
+    with pytest.raises(TypeError, match="dense tensor"):
+        TriMesh(sparse(mesh.vertices), mesh.faces)

@@ -21,7 +21,8 @@ def atomic_path(path):
     path = Path(path)
     # The suffix in lower case: writers that add their own suffix to a name lacking it (numpy's
     # ".npz", ".npy") check it case-sensitively, and would write elsewhere than here.
-    temporary = path.with_name(f".{path.name}.{secrets.token_hex(4)}.part{path.suffix.lower()}")
+    # The name cut to 100 characters: any name the file system holds has a temporary it holds too.
+    temporary = path.with_name(f".{path.name[:100]}.{secrets.token_hex(4)}.part{path.suffix.lower()}")
     # Created with the mode a plain open() gives (0o666 less the umask), unlike mkstemp's 0o600.
     os.close(os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
     strays = []

@@ -24,6 +24,8 @@ def check_face_field(mesh, v, *, name="v", finite=True):
     (and, with ``finite``, without NaN or inf)."""
     if not isinstance(v, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor of shape ({mesh.n_faces}, 3), got {type(v).__name__}")
+    if v.layout != torch.strided:
+        raise TypeError(f"{name} must be a dense tensor, got layout {v.layout} (use .to_dense())")
     if v.shape != (mesh.n_faces, 3):
         raise ValueError(f"{name} must have shape (|F|, 3) = ({mesh.n_faces}, 3), got {tuple(v.shape)}")
     if v.dtype != mesh.dtype:

@@ -237,12 +237,17 @@ def flowlines(
 
     Raises
     ------
+    TypeError
+        mesh not a TriMesh; a field, times or out of the wrong type or dtype.
     ValueError
-        t not finite, n below 2, t together with times.
+        t not finite, n below 2, t together with times; wrong shapes or devices.
     SolveMemoryError
         (a MemoryError) the samples and the solver's basis would not fit in the memory
         available; raised before anything is allocated.
     """
+    if not isinstance(mesh, TriMesh):
+        raise TypeError(f"mesh must be a torchflow.TriMesh, got {type(mesh).__name__}")
+
     def check_memory(count):
         check_solve_memory(mesh.n_vertices, 3, 0 if out is not None else count, mesh.dtype, mesh.device,
                            method=method, options=options, output_dtype=sample_dtype)

@@ -38,6 +38,8 @@ def _as_vertex_tensor(vertices, dtype, device):
         vertices = torch.from_numpy(np.ascontiguousarray(vertices))
     elif not isinstance(vertices, torch.Tensor):
         raise TypeError(f"vertices must be a torch.Tensor or numpy array, got {type(vertices).__name__}")
+    if vertices.layout != torch.strided:
+        raise TypeError(f"vertices must be a dense tensor, got layout {vertices.layout} (use .to_dense())")
     if dtype is None and vertices.dtype == torch.float16:
         raise MeshError("vertices must be float32 or float64, got torch.float16")
     if vertices.device.type == "meta":
@@ -52,6 +54,8 @@ def _as_face_tensor(faces, device):
         faces = torch.from_numpy(np.ascontiguousarray(faces))
     elif not isinstance(faces, torch.Tensor):
         raise TypeError(f"faces must be a torch.Tensor or numpy array, got {type(faces).__name__}")
+    if faces.layout != torch.strided:
+        raise TypeError(f"faces must be a dense tensor, got layout {faces.layout} (use .to_dense())")
     if faces.dtype.is_floating_point or faces.dtype.is_complex or faces.dtype == torch.bool:
         raise MeshError(f"faces must be an integer tensor, got {faces.dtype}")
     if faces.device.type == "meta":
@@ -475,6 +479,14 @@ def _coordinates(tokens):
     return [float(x) for x in tokens]
 
 
+def _index(token):
+    """A face corner's index; ValueError for text or for a value no mesh could reach (beyond int64)."""
+    value = int(token)
+    if abs(value) >= 2**62:
+        raise ValueError(f"vertex index {token} is out of range")
+    return value
+
+
 def _read_obj(path):
     """(vertices, faces) of an OBJ file: the plain layout vectorised, anything else line by line."""
     plain = _read_obj_plain(path)
@@ -493,7 +505,7 @@ def _read_obj_plain(path):
     try:
         vertices = np.array(vertex_rows, dtype="S").astype(np.float64).reshape(-1, 3)
         faces = np.array(face_rows, dtype="S").astype(np.int64).reshape(-1, 3) - 1
-    except ValueError:
+    except (ValueError, OverflowError):
         return None
     if len(faces) and not (faces.min() >= 0 and faces.max() < len(vertices)):
         return None
@@ -511,7 +523,7 @@ def _read_obj_lines(path):
                 if parts[0] == "v":
                     vertices.append(_coordinates(parts[1:4]))
                 elif parts[0] == "f":
-                    corners = [int(p.split("/")[0]) for p in parts[1:]]
+                    corners = [_index(p.split("/")[0]) for p in parts[1:]]
             except ValueError as error:
                 raise MeshError(f"{path}:{line_number}: {error}") from None
             if parts[0] == "f":
@@ -605,7 +617,7 @@ def _read_off_lines(path):
     for line_number, row in body[n_vertices : n_vertices + n_faces]:
         try:
             k = int(row[0])
-            corners = [int(x) for x in row[1 : 1 + k]]
+            corners = [_index(x) for x in row[1 : 1 + k]]
         except ValueError as error:
             raise MeshError(f"{path}:{line_number}: {error}") from None
         if k < 3 or len(corners) < k:

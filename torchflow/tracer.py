@@ -285,8 +285,8 @@ class Tracer:
         max_time = _check_limit("max_time", max_time)
         if max_steps is None:
             max_steps = 10 * math.ceil(math.sqrt(mesh.n_faces))
-        elif isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        elif isinstance(max_steps, bool) or not isinstance(max_steps, int) or not 1 <= max_steps < 2**62:
+            raise ValueError(f"max_steps must be a positive integer below 2**62, got {max_steps!r}")
         with torch.no_grad():
             face, bary = self._seed_locations(seeds)
             return _Walk(self, v.detach(), direction, max_length, max_time, max_steps, face, bary).run()
@@ -311,6 +311,9 @@ class Tracer:
         mesh = self.mesh
         face = torch.as_tensor(face, device=mesh.device)
         bary = torch.as_tensor(bary, device=mesh.device)
+        for name, value in (("seed face ids", face), ("barycentric coordinates", bary)):
+            if value.layout != torch.strided:
+                raise TypeError(f"{name} must be a dense tensor, got layout {value.layout} (use .to_dense())")
         if face.dtype.is_floating_point or face.dtype == torch.bool or face.is_complex():
             raise TypeError(f"seed face ids must be an integer tensor, got {face.dtype}")
         if face.ndim != 1:
@@ -341,7 +344,10 @@ class Tracer:
 def _check_limit(name, value):
     if value is None:
         return None
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # an integer beyond the float range
+        value = math.inf
     if not value >= 0 or math.isinf(value):
         raise ValueError(f"{name} must be a finite non-negative number, got {value}")
     return value

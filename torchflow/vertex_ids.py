@@ -47,6 +47,8 @@ def as_vertex_ids(value, n_vertices, *, name="vertex ids", device=None):
     except (TypeError, ValueError, RuntimeError) as error:
         raise TypeError(f"{name} must be vertex ids (integers) or a boolean mask of the {n_vertices} vertices, "
                         f"got {type(value).__name__} ({error})") from None
+    if ids.layout != torch.strided:
+        raise TypeError(f"{name} must be a dense tensor of vertex ids, got layout {ids.layout} (use .to_dense())")
     if ids.numel() == 0 and ids.dtype.is_floating_point:
         return ids.reshape(-1).long()  # an empty list: no ids, not floats
     if ids.dtype == torch.bool:

@@ -151,9 +151,14 @@ def expm_multiply(
         non-square A; B not (n,) / (n, k); t not scalar/1-D or not strictly monotone;
         NaN or inf in A, B or t; devices differ; A, B or out a meta tensor; out sharing
         memory with B or with a stored A; a matrix-free A whose first product is not of its
-        operand's shape, dtype and device; n too large for ``"dense"``.
+        operand's shape, dtype and device; n too large for ``"dense"``; ‖tA‖ beyond what
+        ``"taylor"`` (a million substeps) or ``"dense"`` (scaling by 2^1000) can take.
     TypeError
         Unsupported type of A or B; integer or other unsupported dtypes; dtypes differ.
+    RuntimeError
+        ``method="ode"`` only: torchdiffeq's step size underflowed, or the integration took
+        more than ``torchflow.expm.ode.MAX_EVALUATIONS`` products (a stiff flow); the message
+        names the cause; ``"krylov"`` solves such problems.
 
     Warns
     -----

@@ -22,6 +22,8 @@ class Operator:
 
     def __init__(self, A):
         if isinstance(A, torch.Tensor):
+            if A.layout != torch.strided and A.ndim != 2:
+                raise ValueError(f"A must be a 2-D (square) matrix, got a sparse tensor of shape {tuple(A.shape)}")
             if A.layout == torch.sparse_coo:
                 A = coo_to_csr(A)
                 self.kind = "sparse"

@@ -219,6 +219,10 @@ def _applying_is_cheaper(batch, n, columns, squarings):
     return 2**squarings * thin < squarings * square + thin
 
 
+#: Squarings beyond this scale A by 2^-s below the float range (1e-301): ‖A‖ of order 1e300.
+MAX_SQUARINGS = 1000
+
+
 def _plan(norm, thetas):
     """(degree index, squarings) for a matrix of 1-norm ``norm``; (-1, 0) for a non-finite one."""
     if not math.isfinite(norm):
@@ -226,7 +230,11 @@ def _plan(norm, thetas):
     for index, theta in enumerate(thetas[:-1]):
         if norm <= theta:
             return (index, 0)
-    return (len(thetas) - 1, max(0, math.ceil(math.log2(norm / thetas[-1]))))
+    squarings = max(0, math.ceil(math.log2(norm / thetas[-1])))
+    if squarings > MAX_SQUARINGS:
+        raise ValueError(f"exp(A) of a matrix of 1-norm {norm:.3g} would need 2^{squarings} scaling: beyond "
+                         "floating point (its entries are far past any representable phase or growth); use a smaller t")
+    return (len(thetas) - 1, squarings)
 
 
 def _degree_18(A, squarings, theta):

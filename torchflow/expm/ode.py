@@ -7,6 +7,19 @@ from .info import ExpmInfo
 from .norms import real_view
 
 
+#: max|t| · ‖A‖₁ beyond which the method refuses before it starts: an explicit integrator's
+#: steps are about 1/‖A‖ long on a stiff flow, so this many steps at least (hours of products);
+#: flows of t = 1 r_M have t‖D_v‖₁ of 50 to 1000 on the shared meshes (163842-vertex sphere: 340).
+MAX_STIFFNESS = 1e5
+#: Products with A after which the integrator gives up where ‖A‖ is not known (matrix-free A),
+#: about 175000 dopri5 steps; ten times what tol = 1e-12 takes at t = 3 r_M on the shared meshes.
+MAX_EVALUATIONS = 2**20
+
+
+class _TooManySteps(Exception):
+    """Raised from inside the right-hand side to stop torchdiffeq."""
+
+
 def _times_power_of_two(X, exponent):
     """X·2^exponent, exact, in two factors (2^exponent alone may leave the float range)."""
     half = exponent // 2
@@ -72,11 +85,18 @@ def expm_multiply_ode(problem, tol, *, ode_method="dopri5", rtol=None, atol=None
     unit = problem.time_unit
 
     def rate(X):
+        if operator.matvecs >= MAX_EVALUATIONS:
+            raise _TooManySteps
         # Not in place: a matrix-free A may return a tensor of its own.
         return operator.matmul(X) if unit == 1.0 else operator.matmul(X) * unit
 
     if unit != 1.0 and ode_options:
         ode_options = {key: value / unit if key in _TIME_OPTIONS else value for key, value in ode_options.items()}
+    norm = operator.norm1()
+    longest = max(map(abs, problem.times), default=0.0)
+    if norm is not None and longest * norm > MAX_STIFFNESS:
+        raise ValueError(f"method='ode' is an explicit integrator, and max|t| · ‖A‖₁ = {longest * norm:.3g} (above "
+                         f"{MAX_STIFFNESS:g}) would take at least as many steps; use method='krylov'")
     result = problem.new_result()
     for sweep in problem.sweeps:
         grid = torch.tensor([0.0] + [sweep.sign * x / unit for x in sweep.times], dtype=B.dtype.to_real(),
@@ -85,6 +105,11 @@ def expm_multiply_ode(problem, tol, *, ode_method="dopri5", rtol=None, atol=None
             trajectory = odeint(
                 lambda _, X: rate(X), B, grid, rtol=rtol, atol=atol, method=ode_method, options=ode_options
             )
+        except _TooManySteps:
+            raise RuntimeError(
+                f"torchdiffeq {ode_method} stopped after {MAX_EVALUATIONS} products with A at rtol={rtol:g}: an explicit "
+                "integrator needs steps of about 1/‖A‖, so ‖tA‖ is too large (a stiff flow) for it; use method='krylov'"
+            ) from None
         except AssertionError as error:
             # torchdiffeq signals a step-size underflow (a stiff or blowing-up flow) by assert.
             raise RuntimeError(

@@ -140,6 +140,14 @@ def _check_finite(name, values):
         raise ValueError(f"{name} contains NaN or inf")
 
 
+def _finite_float(value):
+    """float(value), or inf for an integer beyond the float range (which float() refuses)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf
+
+
 def _time_grid(t, dtype, device):
     """Return (times as Python floats, scalar flag) after checking type, shape and order."""
     if isinstance(t, (bool, str, bytes)):
@@ -147,7 +155,7 @@ def _time_grid(t, dtype, device):
     if getattr(t, "ndim", None) == 0 and not isinstance(t, torch.Tensor):
         t = t.item()  # a 0-d numpy array is a scalar time
     if isinstance(t, numbers.Real):
-        if not math.isfinite(float(t)):
+        if not math.isfinite(_finite_float(t)):
             raise ValueError(f"t must be finite, got {t}")
         return [float(t)], True
     if isinstance(t, torch.Tensor):

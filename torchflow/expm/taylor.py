@@ -26,6 +26,9 @@ from .info import ExpmInfo
 from .norms import column_norms, in_float_range
 
 MAX_DEGREE = 55
+#: Substeps per interval beyond which the method refuses: a million is hours of products on
+#: any matrix, and ‖tA‖ that large (1e6 θ) is a sign of a wrong t or A.
+MAX_SUBSTEPS = 2**20
 # Degrees beyond m + 1 kept in the backward-error series: enough for θ up to ~40.
 _SERIES_EXTRA = 150
 
@@ -88,6 +91,8 @@ def parameters(norm, tol, max_theta, max_degree=MAX_DEGREE):
     """(m, s) minimising m·s with norm/s ≤ min(θ_m(tol), max_theta); (0, 1) for a zero step."""
     if norm == 0:
         return 0, 1
+    if not norm <= torch.finfo(torch.float64).max / 2**60:
+        raise ValueError(f"‖tA‖₁ = {norm:.3g} is beyond what method='taylor' can step through; use a smaller t")
     exponent = math.floor(math.log2(tol))  # round tol down to a power of 2 for the cache
     best = None
     for m, theta_m in enumerate(thetas(exponent, max_degree), start=1):
@@ -139,6 +144,9 @@ def expm_multiply_taylor(problem, tol, *, max_degree=MAX_DEGREE):
             previous = time
             substep_tol = tol * interval / sweep.times[-1]
             degree, substeps = parameters(interval * norm, substep_tol, max_theta, max_degree)
+            if substeps > MAX_SUBSTEPS:
+                raise ValueError(f"method='taylor' would take {substeps:.3g} substeps for ‖tA‖₁ = {interval * norm:.3g} "
+                                 f"(at most {MAX_SUBSTEPS}); use method='krylov', or a smaller t")
             h = sweep.sign * interval / substeps
             growth = torch.exp(h * shift)
             for _ in range(substeps):
