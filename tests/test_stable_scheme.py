@@ -154,7 +154,8 @@ def test_stable_flowlines_stay_in_the_box_on_every_shared_mesh(name):
 def test_auto_cures_the_broken_meshes(name):
     mesh = load_quietly(name)
     v = rotation_field(mesh, [0.0, 0.0, 1.0])
-    t = 0.4 * mesh.characteristic_length
+    # frog's thesis flow leaves the box by 0.1 r_M already (and each solve of it is slow).
+    t = (0.1 if name == "frog.obj" else 0.4) * mesh.characteristic_length
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         thesis = tf.flowlines(mesh, v, t, 13, scheme="thesis")
