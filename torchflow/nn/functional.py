@@ -118,8 +118,9 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
         The field's normal component does not enter D_v.
     features : (|V|, C) or (B, |V|, C) tensor, optional; a list (or None) for a list of meshes
         Default the vertex positions (C = 3: the flowlines from every vertex).
-    t : float, optional
+    t : float or 0-d tensor, optional
         Final time; samples at ``linspace(0, t, n)``, n default round(300 |t| / r_M) per mesh.
+        A tensor that requires grad keeps it: the output is differentiable in t.
     n : int, optional
     times : 1-D sequence, optional
         Explicit times instead of t and n.

@@ -39,6 +39,7 @@ with torch's default and the module's class allowed::
 (for an :class:`MLPField` also ``torch.nn.Sequential``, ``torch.nn.Linear`` and the
 activation's class, ``torch.nn.SiLU`` by default).
 """
+import math
 import warnings
 
 import torch
@@ -185,8 +186,9 @@ class Flow(_MeshModule):
     mesh : TriMesh, optional
         Binds the layer to this mesh (kept as buffers, so ``.to`` and ``.double()``
         move it). Leave it out for a mesh-free layer.
-    t : float, optional
-        Final time; samples at ``linspace(0, t, n)``.
+    t : float or 0-d tensor, optional
+        Final time; samples at ``linspace(0, t, n)``. A tensor that requires grad (e.g. an
+        ``nn.Parameter``, which becomes the layer's) is learnable: the output's gradient reaches it.
     n : int, optional
         Samples, default round(300 |t| / r_M) (per mesh for a mesh-free layer), at least 2.
     times : 1-D sequence, optional
@@ -221,7 +223,14 @@ class Flow(_MeshModule):
             raise ValueError(f"batch must be one of {functional.BATCH_MODES}, got {batch!r}")
         check_scheme(scheme)
         t, n, times = time_grid.check_grid(t, n, times)
-        if mesh is not None:
+        learnable = isinstance(t, torch.Tensor)
+        if mesh is not None and learnable:
+            # A time that requires grad stays what it is (a Parameter is one of the layer's):
+            # the times are formed from it on every call.
+            _MeshModule.__init__(self, mesh)
+            self.register_buffer("times", None)
+            n = time_grid.default_sample_count(mesh, float(t)) if n is None else n
+        elif mesh is not None:
             _MeshModule.__init__(self, mesh)
             self.register_buffer("times", time_grid.sample_times(mesh, t, n, times))
             t = n = None
@@ -247,9 +256,10 @@ class Flow(_MeshModule):
 
     def extra_repr(self):
         if self.vertices is None:
-            where = "mesh-free, " + (f"t={self.t}, n={self.n}" if self.times is None else f"n_times={self.times.shape[0]}")
+            where = "mesh-free, " + (f"t={float(self.t):g}, n={self.n}" if self.times is None else f"n_times={self.times.shape[0]}")
         else:
-            where = f"n_vertices={self.vertices.shape[0]}, n_times={self.times.shape[0]}"
+            grid = f"learnable t, n={self.n}" if self.times is None else f"n_times={self.times.shape[0]}"
+            where = f"n_vertices={self.vertices.shape[0]}, {grid}"
         return f"{where}, method={self.method!r}, batch={self.batch!r}, scheme={self.scheme!r}"
 
 
@@ -369,6 +379,12 @@ class SpectralField(_MeshModule):
         return _normalized(v, self.face_areas) if self.normalized else v
 
 
+def _characteristic_length(face_areas):
+    """r_M = sqrt(A_M / 4π) as a 0-d tensor: on the autograd graph of the vertices, unlike
+    ``TriMesh.characteristic_length`` (a float)."""
+    return torch.sqrt(face_areas.sum() / (4 * math.pi))
+
+
 class MLPField(nn.Module):
     """One network for the fields of many meshes: per-face features → MLP → tangent vector.
 
@@ -422,7 +438,7 @@ class MLPField(nn.Module):
         areas = mesh.face_areas
         centroids = mesh.face_centroids
         centre = (centroids * areas.unsqueeze(1)).sum(0) / areas.sum()
-        inputs = [(centroids - centre) / mesh.characteristic_length, mesh.face_normals]
+        inputs = [(centroids - centre) / _characteristic_length(areas), mesh.face_normals]
         if self.vertex_features:
             if vertex_features is None:
                 raise ValueError(f"this network takes vertex_features of shape (|V|, {self.vertex_features})")
@@ -445,7 +461,7 @@ class MLPField(nn.Module):
                 raise ValueError(f"give one vertex_features tensor per mesh ({len(mesh)}), got {len(features)}")
             return [self(m, h) for m, h in zip(mesh, features)]
         raw = self.mlp(self.face_inputs(mesh, vertex_features))
-        v = mesh.characteristic_length * tangential(raw, mesh.face_normals)
+        v = _characteristic_length(mesh.face_areas) * tangential(raw, mesh.face_normals)
         return _normalized(v, mesh.face_areas) if self.normalized else v
 
     def extra_repr(self):
