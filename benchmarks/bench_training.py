@@ -22,7 +22,7 @@ Usage::
 
     python benchmarks/bench_training.py [--batches 1 4 16] [--dtypes float32 float64]
                                         [--pool large|medium|small] [--repeats 3] [--threads 1]
-                                        [--quick] [--out FILE.md]
+                                        [--tol TOL] [--quick] [--out FILE.md]
 """
 import argparse
 import json
@@ -61,7 +61,7 @@ def mesh_pool(pool, dtype, device):
     return [m.with_vertices(m.vertices / m.characteristic_length).to(dtype=dtype, device=device) for m in made]
 
 
-def worker(dtype_name, batch_size, mode, repeats, pool, device):
+def worker(dtype_name, batch_size, mode, repeats, pool, device, tol=None):
     from torchflow.nn import Flow, MLPField
 
     dtype = DTYPES[dtype_name]
@@ -71,7 +71,7 @@ def worker(dtype_name, batch_size, mode, repeats, pool, device):
     targets = [(m.vertices + 0.01 * torch.randn(m.vertices.shape, generator=generator, dtype=dtype).to(device)) for m in batch]
     torch.manual_seed(0)
     network = MLPField(hidden=(32, 32), normalized=True, dtype=dtype).to(device)
-    flow = Flow(t=FLOW_TIME, n=N_TIMES, batch=mode)
+    flow = Flow(t=FLOW_TIME, n=N_TIMES, batch=mode, tol=tol)
 
     def sync():
         if device != "cpu":
@@ -109,8 +109,9 @@ def worker(dtype_name, batch_size, mode, repeats, pool, device):
     }
 
 
-def run_configuration(dtype_name, batch_size, mode, repeats, pool, device, threads):
-    command = [sys.executable, __file__, "--worker", dtype_name, str(batch_size), mode, str(repeats), pool, device]
+def run_configuration(dtype_name, batch_size, mode, repeats, pool, device, threads, tol=None):
+    command = [sys.executable, __file__, "--worker", dtype_name, str(batch_size), mode, str(repeats), pool, device,
+               "default" if tol is None else repr(tol)]
     # The repository root first, so the worker imports this checkout's torchflow.
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     done = subprocess.run(command, capture_output=True, text=True, env=env, check=False)
@@ -149,11 +150,14 @@ def main(argv=None):
     parser.add_argument("--pool", choices=("small", "medium", "large"), default="large", help="mesh sizes (default large)")
     parser.add_argument("--quick", action="store_true", help="--pool small: a 162- and a 128-vertex mesh, seconds")
     parser.add_argument("--out", type=Path, help="also write the table to this markdown file")
-    parser.add_argument("--worker", nargs=6, help=argparse.SUPPRESS)
+    parser.add_argument("--tol", type=float, default=None,
+                        help="the solves' tolerance for every dtype (default: each dtype's own, 1e-5 / 1e-8)")
+    parser.add_argument("--worker", nargs=7, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
-        dtype_name, batch_size, mode, repeats, pool, device = args.worker
-        print(json.dumps(worker(dtype_name, int(batch_size), mode, int(repeats), pool, device)))
+        dtype_name, batch_size, mode, repeats, pool, device, tol = args.worker
+        tol = None if tol == "default" else float(tol)
+        print(json.dumps(worker(dtype_name, int(batch_size), mode, int(repeats), pool, device, tol)))
         return None
     pool = "small" if args.quick else args.pool
     from tqdm import tqdm
@@ -165,7 +169,7 @@ def main(argv=None):
         for mode in (("loop",) if batch == 1 else ("loop", "block"))
     ]
     rows = [
-        run_configuration(dtype, batch, mode, args.repeats, pool, args.device, args.threads)
+        run_configuration(dtype, batch, mode, args.repeats, pool, args.device, args.threads, args.tol)
         for dtype, batch, mode in tqdm(configurations, desc="configurations")
     ]
     text = table(rows)

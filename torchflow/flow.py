@@ -30,7 +30,7 @@ from ._files import atomic_open
 from .expm import default_tol, expm_multiply
 from .expm.info import ExpmInfo
 from .expm.memory import check_solve_memory
-from .expm.problem import check_out
+from .expm.problem import check_out, refuse_transforms
 from . import time_grid
 from .mesh import TriMesh
 from .operators import CovariantDerivative
@@ -247,6 +247,7 @@ def flowlines(
     """
     if not isinstance(mesh, TriMesh):
         raise TypeError(f"mesh must be a torchflow.TriMesh, got {type(mesh).__name__}")
+    refuse_transforms(v, mesh.vertices, t, times)
 
     def check_memory(count):
         check_solve_memory(mesh.n_vertices, 3, 0 if out is not None else count, mesh.dtype, mesh.device,

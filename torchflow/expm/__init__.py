@@ -34,7 +34,7 @@ from .krylov import expm_multiply_krylov
 from .memory import SolveMemoryError, check_solve_memory
 from .method import Method
 from .ode import expm_multiply_ode
-from .problem import TOLERANCE_FLOOR_EPS, default_tol, make_problem, tolerance_floor
+from .problem import TOLERANCE_FLOOR_EPS, default_tol, make_problem, refuse_transforms, tolerance_floor
 from .structure import STRUCTURES, resolve_structure
 from .taylor import expm_multiply_taylor
 from .trajectory import Trajectory
@@ -51,6 +51,8 @@ METHODS = {
 }
 
 
+# A graph break for torch.compile (adaptive, data-dependent steps): run eagerly inside compiled code.
+@torch.compiler.disable
 def expm_multiply(
     A, B, t, *, method="krylov", tol=None, adjoint="auto", structure="auto", return_info=False, out=None, **options
 ):
@@ -173,6 +175,7 @@ def expm_multiply(
         raise ValueError(f"unknown adjoint {adjoint!r}; choose one of {ADJOINTS}")
     if structure not in STRUCTURES:
         raise ValueError(f"unknown structure {structure!r}; choose one of {STRUCTURES}")
+    refuse_transforms(A, B, t)
     problem = make_problem(A, B, t, out)
     # A given out= is allocated already; only the basis is new.
     check_solve_memory(problem.operator.n, problem.B.shape[1], 0 if out is not None else len(problem.times),

@@ -99,9 +99,10 @@ class _ExpmMultiply(torch.autograd.Function):
         # would return these gradients as constants when G itself needs no grad, which
         # makes Hessian-vector products silently wrong; refuse instead.
         if torch.is_grad_enabled():
-            raise RuntimeError(
+            raise NotImplementedError(
                 "expm_multiply supports first derivatives only: double backward (backward or "
-                "autograd.grad with create_graph=True through expm_multiply) is not implemented"
+                "autograd.grad with create_graph=True through expm_multiply) is not implemented; "
+                "for second-order information use finite differences of gradients"
             )
         setting = ctx.setting
         problem = setting.problem

@@ -49,6 +49,9 @@ _LONG_DOTS = 2**18
 # Unweighted float64 blocks of at least this many entries: the norm as √(x·x) (see Arnoldi.norm).
 _LONG_NORM = 2**15
 _EPS64 = torch.finfo(torch.float64).eps
+#: Σ|β y_i| beyond this many times the columns' norms means the incomplete basis cancels: an
+#: orthonormal one of m ≤ 128 blocks gives at most √m ≈ 11 times.
+CANCELLATION = 100.0
 # orth="auto" with n up to this: full orthogonalisation, basis up to n (exact after n blocks).
 FULL_BELOW = 128
 # A sweep's first basis in its output rows (see _output_rows_for_basis): at least this many
@@ -376,7 +379,8 @@ def expm_multiply_krylov(
         in the Arnoldi relation for any A; fastest when A is close to skew- or
         self-adjoint). ``"auto"`` (default): incomplete, switching to full for the rest
         of the sweep as soon as a step's rounding estimate (cancellation in V_m y)
-        exceeds a tenth of the tolerance — the safe choice for non-normal A; full from
+        exceeds a tenth of the tolerance while the basis cancels (Σ|β y_i| over
+        ``CANCELLATION`` times ‖X‖) — the safe choice for non-normal A; full from
         the start when n ≤ ``FULL_BELOW``, with m_max = n by default, so that one step
         spans the whole space and is exact.
     orth_window : int
@@ -533,8 +537,11 @@ class _Stepper:
             # the float64 exponential of h H.
             mass = coefficients.abs().sum(1).max()
             cancellation = self.eps * mass * self.spread
+            # Full orthogonalisation helps only where the basis cancels (Σ|β y_i| far beyond
+            # what orthonormal blocks give, √m ‖X‖); the rounding of an orthonormal
+            # combination (float32 near its tolerance) stays whatever the basis.
             if self.may_fall_back and self.window is not None and bool(
-                (cancellation > 0.1 * self.tol * reference).any()
+                ((cancellation > 0.1 * self.tol * reference) & (mass * self.spread > CANCELLATION * reference)).any()
             ):
                 self._fall_back()
                 continue  # redo the step with full orthogonalisation

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import List, Optional
 
 import torch
+from torch.autograd import forward_ad
 
 from .linear_operator import Operator
 
@@ -203,6 +204,30 @@ def _sweeps(times):
         if side:
             sweeps.append(Sweep(sign, [x for x, _ in side], [i for _, i in side]))
     return sweeps, [i for i, x in enumerate(times) if x == 0]
+
+
+def refuse_transforms(*inputs):
+    """NotImplementedError for inputs under torch.func transforms (vmap, jvp, jacfwd) or forward AD.
+
+    The solve writes into buffers and steps adaptively by values, which neither batching
+    rules nor forward-mode AD can follow; torch's own errors there name internal ops.
+    """
+    # torch.func wraps its tensors; torch offers no public test for that (torch 2.1 and later).
+    wrapped = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", lambda tensor: False)
+    for value in inputs:
+        if not isinstance(value, torch.Tensor):
+            continue
+        if wrapped(value):
+            raise NotImplementedError(
+                "torchflow's solves do not run under torch.func transforms (vmap, jvp, jacfwd, grad): for many "
+                "fields stack them into one call (torchflow.nn.functional.flow takes a (B, |F|, 3) batch), and "
+                "differentiate with reverse-mode autograd (loss.backward, torch.autograd.grad)"
+            )
+        if not value.is_sparse and forward_ad.unpack_dual(value).tangent is not None:
+            raise NotImplementedError(
+                "torchflow's solves have no forward-mode derivative (forward_ad dual tensors): use reverse-mode "
+                "autograd (loss.backward, torch.autograd.grad, torch.autograd.functional.jacobian)"
+            )
 
 
 def check_out(out, B, n_times, scalar_time, inputs=()):

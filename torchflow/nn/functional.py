@@ -30,7 +30,7 @@ from typing import List
 import torch
 
 from .. import time_grid
-from ..expm import default_tol, expm_multiply, tolerance_floor
+from ..expm import default_tol, expm_multiply, refuse_transforms, tolerance_floor
 from ..mesh import TriMesh
 from ..operators import CovariantDerivative, StableDerivative, csr_tensor
 from ..schemes import SchemeChoice, SchemeWarning, check_scheme, range_certificate, stable_flow
@@ -107,6 +107,9 @@ class FlowInfo:
     amplification: List[float]
 
 
+# A graph break for torch.compile: the solve is data-dependent Python (adaptive steps, checks that
+# read values), which dynamo cannot trace; a compiled model runs it eagerly, gradients included.
+@torch.compiler.disable
 def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov", tol=None, batch="auto",
          scheme="auto", return_info=False):
     """Transport features along tangent fields: exp(s_i D_v) · features at n times.
@@ -115,7 +118,8 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
     ----------
     mesh : TriMesh, or a list of TriMesh
     v : (|F|, 3) or (B, |F|, 3) tensor, the mesh's dtype and device; a list (one per mesh) for a list of meshes
-        The field's normal component does not enter D_v.
+        The field's normal component does not enter D_v. One (|F|, 3) field with (B, |V|, C)
+        features flows each of the B feature sets (in one solve; FlowInfo then has one entry).
     features : (|V|, C) or (B, |V|, C) tensor, optional; a list (or None) for a list of meshes
         Default the vertex positions (C = 3: the flowlines from every vertex).
     t : float or 0-d tensor, optional
@@ -149,6 +153,17 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
     if batch not in BATCH_MODES:
         raise ValueError(f"batch must be one of {BATCH_MODES}, got {batch!r}")
     check_scheme(scheme)
+    refuse_transforms(*(v if isinstance(v, (list, tuple)) else [v]),
+                      *(features if isinstance(features, (list, tuple)) else [features]), t, times)
+    if _one_field_many_features(mesh, v, features):
+        # One operator and one solve for all of them: the B feature sets side by side as columns.
+        B, n_vertices, C = features.shape
+        columns = features.permute(1, 0, 2).reshape(n_vertices, B * C)
+        solved = flow(mesh, v, columns, t=t, n=n, times=times, method=method, tol=tol, batch=batch, scheme=scheme,
+                      return_info=return_info)
+        out, info = solved if return_info else (solved, None)
+        out = out.view(out.shape[0], n_vertices, B, C).permute(2, 0, 1, 3)
+        return (out, info) if return_info else out
     if isinstance(mesh, (list, tuple)):
         result, outputs, choices, pieces = _flow_list(mesh, v, features, t, n, times, method, tol, batch, scheme)
     else:
@@ -162,6 +177,12 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
         return result
     amplification = [_amplification(X, out) for (_, _, X, _), out in zip(pieces, outputs)]
     return result, FlowInfo(choices, amplification)
+
+
+def _one_field_many_features(mesh, v, features):
+    """Whether the call is one (|F|, 3) field on one mesh with (B, |V|, C) features."""
+    return (isinstance(mesh, TriMesh) and isinstance(v, torch.Tensor) and v.ndim == 2
+            and isinstance(features, torch.Tensor) and features.ndim == 3 and features.shape[1] == mesh.n_vertices)
 
 
 def _amplification(features, output):
@@ -262,6 +283,24 @@ def _solve(pieces, times, method, tol, batch):
     out = expm_multiply(D, X, times, method=method, tol=tolerance)
     sizes = [D.shape[0] for D, _ in pieces]
     return [part * scale for part, scale in zip(torch.split(out, sizes, dim=1), scales)]
+
+
+def samples_as_channels(out):
+    """The time samples of :func:`flow`'s output moved into the channels, for a per-vertex next layer.
+
+    Parameters
+    ----------
+    out : (n, |V|, C) or (B, n, |V|, C) tensor
+
+    Returns
+    -------
+    (|V|, n·C) or (B, |V|, n·C) tensor
+        Channel s·C + c is channel c at time s_s.
+    """
+    if not isinstance(out, torch.Tensor) or out.ndim not in (3, 4):
+        raise ValueError(f"out must be flow's (n, |V|, C) or (B, n, |V|, C) output, got {getattr(out, 'shape', type(out))}")
+    moved = out.movedim(-3, -2)
+    return moved.reshape(*moved.shape[:-2], -1)
 
 
 def block_diagonal(matrices):
