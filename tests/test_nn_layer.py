@@ -98,3 +98,20 @@ def test_samples_as_channels_puts_each_time_beside_the_others(shape):
     assert moved.shape == shape[:-3] + (vertices, n * channels)
     for s in range(n):
         torch.testing.assert_close(moved[..., s * channels:(s + 1) * channels], out[..., s, :, :])
+
+
+@pytest.mark.parametrize("subdivisions", [3, 4])
+def test_float32_at_its_tolerance_keeps_the_short_recurrence_and_meets_it(subdivisions):
+    # Rounding of an orthonormal combination near float32's tolerance is no cancellation: the
+    # solve must not redo its step with full orthogonalisation (about twice the products).
+    mesh64 = meshes.icosphere(subdivisions)
+    v64 = torchflow.fields.random_lb_field(mesh64, k=20, seed=0)
+    X64 = torch.randn(mesh64.n_vertices, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    times = torch.linspace(0, 0.3 * mesh64.characteristic_length, 8, dtype=torch.float64)
+    exact = torchflow.expm_multiply(torchflow.CovariantDerivative.of(mesh64)(v64), X64, times, tol=1e-13)
+    mesh = mesh64.to(dtype=torch.float32)
+    D = torchflow.CovariantDerivative.of(mesh)(v64.float())
+    out, info = torchflow.expm_multiply(D, X64.float(), times.float(), return_info=True)
+    assert info.orthogonalization == "incomplete" and info.rejected_steps == 0
+    error = ((out.double() - exact).norm(dim=1) / X64.norm(dim=0)).max()
+    assert error <= 1e-5
