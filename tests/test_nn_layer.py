@@ -115,3 +115,25 @@ def test_float32_at_its_tolerance_keeps_the_short_recurrence_and_meets_it(subdiv
     assert info.orthogonalization == "incomplete" and info.rejected_steps == 0
     error = ((out.double() - exact).norm(dim=1) / X64.norm(dim=0)).max()
     assert error <= 1e-5
+
+
+def test_under_autocast_the_solve_runs_in_the_mesh_dtype_and_gradients_reach_the_network(field):
+    mesh = meshes.icosphere(2).to(dtype=torch.float32)
+    v = field.float()
+    torch.manual_seed(0)
+    lift = nn.Linear(3, 2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        features = lift(mesh.vertices)
+        assert features.dtype == torch.bfloat16
+        out = flow(mesh, v, features, t=0.1, n=3)
+    assert out.dtype == torch.float32
+    reference = flow(mesh, v, features.float(), t=0.1, n=3)
+    torch.testing.assert_close(out, reference)
+    out.sum().backward()
+    assert lift.weight.grad is not None and bool(torch.isfinite(lift.weight.grad).all())
+
+
+def test_outside_autocast_a_lower_precision_is_refused(field):
+    mesh = meshes.icosphere(2).to(dtype=torch.float32)
+    with pytest.raises(TypeError, match="dtype torch.bfloat16"):
+        flow(mesh, field.float(), mesh.vertices.to(torch.bfloat16), t=0.1, n=3)

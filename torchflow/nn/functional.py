@@ -149,7 +149,17 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
 
     Gradients reach v, the features, and the vertex positions where ``mesh.vertices``
     requires grad (through the scheme that ran).
+
+    Inside a ``torch.autocast`` region the solve runs in the mesh's dtype with autocast off
+    (as torch runs its numerically sensitive ops in float32): fields and features of a lower
+    precision (bfloat16, float16) are cast up, and the output has the mesh's dtype. Outside
+    one, a dtype other than the mesh's is refused.
     """
+    devices = {m.device.type for m in (mesh if isinstance(mesh, (list, tuple)) else [mesh]) if isinstance(m, TriMesh)}
+    if any(_autocast_enabled(device) for device in devices):
+        with torch.autocast(devices.pop(), enabled=False):
+            return flow(*_in_mesh_dtype(mesh, v, features), t=t, n=n, times=times, method=method, tol=tol,
+                        batch=batch, scheme=scheme, return_info=return_info)
     if batch not in BATCH_MODES:
         raise ValueError(f"batch must be one of {BATCH_MODES}, got {batch!r}")
     check_scheme(scheme)
@@ -177,6 +187,29 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
         return result
     amplification = [_amplification(X, out) for (_, _, X, _), out in zip(pieces, outputs)]
     return result, FlowInfo(choices, amplification)
+
+
+def _autocast_enabled(device_type):
+    try:
+        return torch.is_autocast_enabled(device_type)
+    except TypeError:  # torch before 2.4: one query per device type
+        return torch.is_autocast_cpu_enabled() if device_type == "cpu" else torch.is_autocast_enabled()
+
+
+def _in_mesh_dtype(mesh, v, features):
+    """(mesh, v, features) with floating tensors of a lower precision cast to their mesh's dtype."""
+    def cast(x, target):
+        if isinstance(x, torch.Tensor) and x.is_floating_point() and x.dtype != target.dtype and x.element_size() < target.vertices.element_size():
+            return x.to(target.dtype)
+        return x
+
+    if isinstance(mesh, (list, tuple)):
+        features = [None] * len(mesh) if features is None else features
+        if isinstance(v, (list, tuple)) and isinstance(features, (list, tuple)) and len(v) == len(features) == len(mesh):
+            v = [cast(field, m) for field, m in zip(v, mesh)]
+            features = [cast(x, m) for x, m in zip(features, mesh)]
+        return mesh, v, features
+    return mesh, cast(v, mesh), cast(features, mesh)
 
 
 def _one_field_many_features(mesh, v, features):

@@ -407,6 +407,9 @@ class MLPField(nn.Module):
     normalized : bool, default False
         Divide each mesh's field by its area-weighted mean norm.
     dtype : torch.dtype, default torch.float64
+        The dtype of the meshes it is used on (not ``torch.get_default_dtype()``): meshes are
+        float64 unless asked otherwise (``TriMesh.load``, the built-in meshes), because the
+        geometry of slivers needs it; pass ``torch.float32`` for float32 meshes.
 
     Shapes
     ------
