@@ -34,9 +34,12 @@ def test_flow_transports_features_and_batches(sphere):
     torch.testing.assert_close(layer(v[0], ones), ones.expand(4, -1, -1), rtol=0, atol=1e-12)
 
 
-def test_flow_default_samples_and_float32(sphere):
+def test_flow_needs_n_with_t_and_runs_in_float32(sphere):
     t = 0.1 * sphere.characteristic_length
-    assert Flow(sphere, t).times.shape == (30,)
+    with pytest.raises(ValueError, match="give n"):
+        Flow(sphere, t)
+    with pytest.raises(ValueError, match="give n"):
+        Flow(t=t)
     mesh32 = sphere.to(dtype=torch.float32)
     v = fields.random_lb_field(sphere, k=10, seed=0)
     out32 = Flow(mesh32, 0.1, 4)(v.float())

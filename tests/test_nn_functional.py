@@ -60,14 +60,13 @@ def test_list_of_meshes_block_meets_tol_per_mesh_at_different_scales(small):
             assert relative_error(out, dense_flow(mesh, field, mesh.vertices, times)) < 1e-8
 
 
-def test_list_with_per_mesh_default_samples(small):
+def test_a_list_needs_n_with_t_so_that_every_mesh_has_the_same_samples(small):
     v = [random_tangent_field(mesh, seed=0) for mesh in small]
-    t = 0.05
-    outs = flow(small, v, t=t)
-    for mesh, field, out in zip(small, v, outs):
-        n = max(2, round(300 * t / mesh.characteristic_length))
-        times = torch.linspace(0, t, n, dtype=torch.float64)
-        assert out.shape[0] == n
+    with pytest.raises(ValueError, match="give n"):
+        flow(small, v, t=0.05)
+    for mesh, field, out in zip(small, v, flow(small, v, t=0.05, n=4)):
+        assert out.shape[0] == 4
+        times = torch.linspace(0, 0.05, 4, dtype=torch.float64)
         assert relative_error(out, dense_flow(mesh, field, mesh.vertices, times)) < 1e-8
 
 
@@ -96,10 +95,8 @@ def test_mesh_free_flow_equals_mesh_bound(small):
     bound, free = Flow(mesh, 0.1, 4), Flow(t=0.1, n=4)
     torch.testing.assert_close(free(mesh, v), bound(v), rtol=0, atol=0)
     assert Flow(times=[0.0, 0.05, 0.1])(mesh, v).shape == (3, mesh.n_vertices, 3)
-    # Default n per mesh, one layer on meshes of different sizes.
-    free_default = Flow(t=0.05)
-    for m in small:
-        assert free_default(m, random_tangent_field(m)).shape[0] == max(2, round(15 / m.characteristic_length))
+    with pytest.raises(ValueError, match="give n"):  # no default n per mesh in a layer
+        Flow(t=0.05)
     assert "mesh-free" in repr(free)
 
 

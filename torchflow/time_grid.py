@@ -27,7 +27,12 @@ def default_sample_count(mesh, t):
     return max(2, round(count))
 
 
-def check_grid(t=None, n=None, times=None):
+#: Why the layers of torchflow.nn take no default n.
+_N_REQUIRED = ("give n (the number of samples) with t, or times: in torchflow.nn the output's size is part of the "
+               "model, and the thesis's default round(300 |t| / r_M) would change it with each mesh's size")
+
+
+def check_grid(t=None, n=None, times=None, *, require_n=False):
     """Validate a grid without a mesh: t finite, n an integer ≥ 2, or finite 1-D times.
 
     Returns
@@ -59,6 +64,8 @@ def check_grid(t=None, n=None, times=None):
             if n < 2:
                 raise ValueError(f"n must be at least 2 (the start and the end), got {n}")
             n = int(n)
+        elif require_n:
+            raise ValueError(_N_REQUIRED)
         return (float(t) if learnable is None else learnable), n, None
     if t is not None or n is not None:
         raise ValueError("give either t (and optionally n) or times, not both")
@@ -71,7 +78,7 @@ def check_grid(t=None, n=None, times=None):
     return None, None, times
 
 
-def sample_times(mesh, t=None, n=None, times=None, *, check_memory=None):
+def sample_times(mesh, t=None, n=None, times=None, *, check_memory=None, require_n=False):
     """(n,) times of the mesh's dtype and device: ``linspace(0, t, n)`` or ``times``.
 
     A ``t`` (or ``times``) that requires grad gives times that carry its gradient.
@@ -79,7 +86,7 @@ def sample_times(mesh, t=None, n=None, times=None, *, check_memory=None):
     ``check_memory(n)``, when given, runs before the grid is allocated (n = 1e11 must be
     refused, not allocated).
     """
-    t, n, times = check_grid(t, n, times)
+    t, n, times = check_grid(t, n, times, require_n=require_n)
     largest = torch.finfo(mesh.dtype).max
     if times is not None:
         if times.is_complex():

@@ -123,9 +123,11 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
     features : (|V|, C) or (B, |V|, C) tensor, optional; a list (or None) for a list of meshes
         Default the vertex positions (C = 3: the flowlines from every vertex).
     t : float or 0-d tensor, optional
-        Final time; samples at ``linspace(0, t, n)``, n default round(300 |t| / r_M) per mesh.
-        A tensor that requires grad keeps it: the output is differentiable in t.
-    n : int, optional
+        Final time; samples at ``linspace(0, t, n)``. A tensor that requires grad keeps it:
+        the output is differentiable in t.
+    n : int
+        Samples, at least 2; required with t (a layer's output size must not depend on the
+        mesh, as :func:`torchflow.flowlines`'s default round(300 |t| / r_M) does).
     times : 1-D sequence, optional
         Explicit times instead of t and n.
     method, tol : passed to :func:`torchflow.expm_multiply` (tol default 1e-8 for
@@ -179,7 +181,7 @@ def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov",
     else:
         positions = features is None
         fields, features, batched = _check_one_mesh(mesh, v, features)
-        sample_times = time_grid.sample_times(mesh, t, n, times)
+        sample_times = time_grid.sample_times(mesh, t, n, times, require_n=True)
         pieces = [(mesh, field, X, positions) for field, X in zip(fields, features)]
         outputs, choices = _solve_schemes(pieces, sample_times, method, tol, batch, scheme)
         result = torch.stack(outputs) if batched else outputs[0]
@@ -236,7 +238,7 @@ def _flow_list(meshes, fields, features, t, n, times, method, tol, batch, scheme
     problems, grids, batched = [], [], []
     for mesh, v, feature in zip(meshes, fields, features):
         stack, stacked_features, was_batched = _check_one_mesh(mesh, v, feature)
-        grids.append(time_grid.sample_times(mesh, t, n, times))
+        grids.append(time_grid.sample_times(mesh, t, n, times, require_n=True))
         problems.append([(mesh, field, X, feature is None) for field, X in zip(stack, stacked_features)])
         batched.append(was_batched)
     shared = all(g.shape == grids[0].shape and g.dtype == grids[0].dtype and bool((g == grids[0]).all()) for g in grids)

@@ -189,8 +189,9 @@ class Flow(_MeshModule):
     t : float or 0-d tensor, optional
         Final time; samples at ``linspace(0, t, n)``. A tensor that requires grad (e.g. an
         ``nn.Parameter``, which becomes the layer's) is learnable: the output's gradient reaches it.
-    n : int, optional
-        Samples, default round(300 |t| / r_M) (per mesh for a mesh-free layer), at least 2.
+    n : int
+        Samples, at least 2; required with t (the output's size is part of a model; the
+        default of :func:`torchflow.flowlines`, round(300 |t| / r_M), would vary with the mesh).
     times : 1-D sequence, optional
         Explicit times instead of t and n.
     method, tol, batch, scheme : passed to :func:`torchflow.nn.functional.flow` (``scheme``
@@ -222,14 +223,13 @@ class Flow(_MeshModule):
         if batch not in functional.BATCH_MODES:
             raise ValueError(f"batch must be one of {functional.BATCH_MODES}, got {batch!r}")
         check_scheme(scheme)
-        t, n, times = time_grid.check_grid(t, n, times)
+        t, n, times = time_grid.check_grid(t, n, times, require_n=True)
         learnable = isinstance(t, torch.Tensor)
         if mesh is not None and learnable:
             # A time that requires grad stays what it is (a Parameter is one of the layer's):
             # the times are formed from it on every call.
             _MeshModule.__init__(self, mesh)
             self.register_buffer("times", None)
-            n = time_grid.default_sample_count(mesh, float(t)) if n is None else n
         elif mesh is not None:
             _MeshModule.__init__(self, mesh)
             self.register_buffer("times", time_grid.sample_times(mesh, t, n, times))
