@@ -137,3 +137,19 @@ def test_outside_autocast_a_lower_precision_is_refused(field):
     mesh = meshes.icosphere(2).to(dtype=torch.float32)
     with pytest.raises(TypeError, match="dtype torch.bfloat16"):
         flow(mesh, field.float(), mesh.vertices.to(torch.bfloat16), t=0.1, n=3)
+
+
+@pytest.mark.parametrize("normalized", [False, True])
+def test_an_mlp_field_of_batched_features_is_each_entry_s_field(normalized):
+    from torchflow.nn import MLPField
+
+    torch.manual_seed(0)
+    mesh = meshes.icosphere(1)
+    network = MLPField(vertex_features=2, hidden=(8,), normalized=normalized)
+    features = torch.randn(3, mesh.n_vertices, 2, dtype=torch.float64)
+    batched = network(mesh, features)
+    assert batched.shape == (3, mesh.n_faces, 3)
+    torch.testing.assert_close(batched, torch.stack([network(mesh, h) for h in features]), rtol=1e-14, atol=1e-14)
+    assert flow(mesh, batched, t=0.1, n=3).shape == (3, 3, mesh.n_vertices, 3)
+    with pytest.raises(ValueError, match=r"\(B, 42, 2\)"):
+        network(mesh, torch.randn(2, 3, mesh.n_vertices, 2, dtype=torch.float64))

@@ -414,8 +414,9 @@ class MLPField(nn.Module):
     Shapes
     ------
     forward(mesh, vertex_features=None):
-        vertex_features : (|V|, C)
-        returns (|F|, 3), tangent to the faces; a list of meshes (and of features) gives a list.
+        vertex_features : (|V|, C), or (B, |V|, C) for B fields on the mesh
+        returns (|F|, 3) (or (B, |F|, 3)), tangent to the faces; a list of meshes (and of
+        features) gives a list.
     """
 
     def __init__(self, vertex_features=0, hidden=(64, 64), *, activation=nn.SiLU, normalized=False, dtype=torch.float64):
@@ -432,7 +433,7 @@ class MLPField(nn.Module):
         self.normalized = normalized
 
     def face_inputs(self, mesh, vertex_features=None):
-        """(|F|, 6 + C): the network's input on each face of ``mesh`` (see the class docs)."""
+        """(|F|, 6 + C), or (B, |F|, 6 + C) for (B, |V|, C) features: the network's input on each face of ``mesh``."""
         if not isinstance(mesh, TriMesh):
             raise TypeError(f"mesh must be a torchflow.TriMesh, got {type(mesh).__name__}")
         dtype = self.mlp[0].weight.dtype
@@ -445,17 +446,21 @@ class MLPField(nn.Module):
         if self.vertex_features:
             if vertex_features is None:
                 raise ValueError(f"this network takes vertex_features of shape (|V|, {self.vertex_features})")
-            if not isinstance(vertex_features, torch.Tensor) or vertex_features.shape != (mesh.n_vertices, self.vertex_features):
+            shape = tuple(getattr(vertex_features, "shape", ()))
+            if not isinstance(vertex_features, torch.Tensor) or shape[-2:] != (mesh.n_vertices, self.vertex_features) or (
+                    len(shape) not in (2, 3)):
                 raise ValueError(
-                    f"vertex_features must have shape ({mesh.n_vertices}, {self.vertex_features}), "
-                    f"got {tuple(getattr(vertex_features, 'shape', ()))}"
+                    f"vertex_features must have shape ({mesh.n_vertices}, {self.vertex_features}) or "
+                    f"(B, {mesh.n_vertices}, {self.vertex_features}), got {shape}"
                 )
             if vertex_features.dtype != dtype:
                 raise TypeError(f"vertex_features has dtype {vertex_features.dtype} but the network is {dtype}")
-            inputs.append(vertex_features[mesh.faces].mean(1))
+            # The mean over each face's corners, for every batch entry: (…, |F|, C).
+            corner_means = vertex_features[..., mesh.faces.reshape(-1), :].unflatten(-2, (mesh.n_faces, 3)).mean(-2)
+            inputs = [x.expand(*corner_means.shape[:-1], x.shape[-1]) for x in inputs] + [corner_means]
         elif vertex_features is not None:
             raise ValueError("this network was built with vertex_features=0 and takes no vertex features")
-        return torch.cat(inputs, dim=1)
+        return torch.cat(inputs, dim=-1)
 
     def forward(self, mesh, vertex_features=None):
         if isinstance(mesh, (list, tuple)):
