@@ -12,7 +12,11 @@ v_m; the loss is the mean squared distance between ``Flow``'s flowlines of v_m a
 targets, / r_M², averaged over the meshes. The loss is also reported on meshes the
 network never trained on.
 
-    python examples/train_on_meshes.py [--epochs 30] [--out examples/out] [--quick]
+The meshes come from a ``torchflow.data.MeshDataset`` (each prepared once for the layer;
+with ``--cache-dir`` the shared files are kept parsed on disk between runs) and are
+batched by a ``DataLoader`` whose ``collate`` keeps meshes of different sizes as lists.
+
+    python examples/train_on_meshes.py [--epochs 30] [--out examples/out] [--quick] [--cache-dir DIR]
     torchrun --standalone --nproc_per_node 2 examples/train_on_meshes.py --quick
 
 Under torchrun each process takes every W-th training mesh and the model is wrapped
@@ -25,9 +29,11 @@ import time
 from pathlib import Path
 
 import torch
+from torch.utils.data import DataLoader
 
 import torchflow as tf
 from torchflow import fields
+from torchflow.data import MeshDataset, collate
 from torchflow.nn import Flow, MLPField
 
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
@@ -54,8 +60,8 @@ def generated_meshes(count, quick, generator):
 
 
 def shared_meshes():
-    """The clean closed shared meshes that are small (bunny, spot), where present."""
-    return [tf.TriMesh.load(SHARED_MESHES / name) for name in ("bunny.obj", "spot.obj") if (SHARED_MESHES / name).is_file()]
+    """The files of the clean closed shared meshes that are small (bunny, spot), where present."""
+    return [SHARED_MESHES / name for name in ("bunny.obj", "spot.obj") if (SHARED_MESHES / name).is_file()]
 
 
 def with_target(mesh, generator, flow):
@@ -71,10 +77,15 @@ def with_target(mesh, generator, flow):
 
 
 def loss(network, flow, batch):
-    """Mean over the batch's meshes of the mean squared flowline distance / r_M²."""
-    meshes = [mesh for mesh, _, _ in batch]
-    predicted = flow(meshes, network(meshes, [h for _, h, _ in batch]))
-    terms = [((p - target) ** 2).sum(-1).mean() / mesh.characteristic_length**2 for p, (mesh, _, target) in zip(predicted, batch)]
+    """Mean over the batch's meshes of the mean squared flowline distance / r_M².
+
+    ``batch`` is what :func:`torchflow.data.collate` makes of (mesh, features, target)
+    items: a list of meshes, a list of features and a list of targets.
+    """
+    meshes, features, targets = batch
+    predicted = flow(meshes, network(meshes, features))
+    terms = [((p - target) ** 2).sum(-1).mean() / mesh.characteristic_length**2
+             for p, mesh, target in zip(predicted, meshes, targets)]
     return sum(terms) / len(terms)
 
 
@@ -101,6 +112,8 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=Path("examples/out"))
     parser.add_argument("--no-shared", action="store_true", help="leave out the shared meshes")
     parser.add_argument("--quick", action="store_true", help="6 small meshes, 12 epochs: seconds")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="keep the parsed mesh files on disk in this folder between runs (default: no disk cache)")
     args = parser.parse_args(argv)
     n_meshes, epochs = (6, 12) if args.quick else (args.meshes, args.epochs)
     torch.set_num_threads(args.threads)
@@ -109,12 +122,13 @@ def main(argv=None):
 
     generator = torch.Generator().manual_seed(0)
     flow = Flow(t=FLOW_TIME, n=SAMPLES)
-    train = generated_meshes(n_meshes, args.quick, generator)
+    sources = generated_meshes(n_meshes, args.quick, generator)
     if not (args.quick or args.no_shared):
-        train += shared_meshes()
+        sources += shared_meshes()
     held_out = generated_meshes(3, args.quick, torch.Generator().manual_seed(1))
-    train = [with_target(mesh, generator, flow) for mesh in train]
-    held_out = [with_target(mesh, generator, flow) for mesh in held_out]
+    # The dataset keeps its meshes, so their per-mesh precomputation is paid once for all epochs.
+    train = [with_target(mesh, generator, flow) for mesh in MeshDataset(sources, cache_dir=args.cache_dir)]
+    held_out = [with_target(mesh, generator, flow) for mesh in MeshDataset(held_out)]
     # Equal shares, so every process takes the same number of steps (DDP syncs each one).
     share = len(train) // world_size
     mine = train[rank::world_size][:share]
@@ -137,18 +151,19 @@ def main(argv=None):
     history = {"train": [], "held out": []}
     start = time.perf_counter()
     for epoch in tqdm(range(epochs), desc="epochs", disable=not main_process, leave=False):
+        # In this process (no workers): the items keep their caches, and each epoch's order is
+        # the permutation seeded by the epoch, as in every process.
         order = torch.randperm(len(mine), generator=torch.Generator().manual_seed(epoch)).tolist()
         total = 0.0
-        for first in range(0, len(mine), args.batch):
-            batch = [mine[i] for i in order[first : first + args.batch]]
+        for batch in DataLoader(mine, batch_size=args.batch, sampler=order, collate_fn=collate):
             optimizer.zero_grad()
             value = loss(model, flow, batch)
             value.backward()
             optimizer.step()
-            total += float(value.detach()) * len(batch)
+            total += float(value.detach()) * len(batch[0])
         history["train"].append(total / len(mine))
         with torch.no_grad():
-            history["held out"].append(float(loss(network, flow, held_out)))
+            history["held out"].append(float(loss(network, flow, collate(held_out))))
     elapsed = time.perf_counter() - start
     if world_size > 1:
         import torch.distributed as dist

@@ -12,6 +12,7 @@ from .tracer import StopReason, Tracer, TraceResult, trace
 from .operators import CovariantDerivative, covariant_derivative
 from .validation import MeshError, MeshWarning
 from . import nn  # after the package it builds on
+from . import data
 
 __version__ = "0.1.0"
 
@@ -36,6 +37,7 @@ __all__ = [
     "Tracer",
     "TriMesh",
     "covariant_derivative",
+    "data",
     "expm_multiply",
     "fields",
     "flowlines",

@@ -16,8 +16,6 @@ vanishes).
 import contextlib
 import hashlib
 import warnings
-import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +23,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
-from .._files import atomic_open
+from .._checked_archive import read_checked, write_checked
 from ..operators import cotan_laplacian
 from ..sparse import to_scipy
 from .basic import gradient, normalize
@@ -46,13 +44,6 @@ class CacheWarning(UserWarning):
     """
 
 
-#: The arrays of a cache file: the eigenpairs, the :func:`mesh_hash` they belong to, and
-#: their :func:`_checksum` (over the key and both arrays).
-_ARRAYS = ("values", "vectors", "key", "checksum")
-#: What reading a damaged .npz raises: truncated or foreign bytes, a member's CRC, a pickled array.
-_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
-
-
 def _cache_files(cache_dir, key):
     """Eigenpair files of the mesh with this key, as (number of pairs, path)."""
     found = []
@@ -61,16 +52,6 @@ def _cache_files(cache_dir, key):
         if count.isdigit():
             found.append((int(count), path))
     return sorted(found)
-
-
-def _checksum(key, values, vectors):
-    """sha256 hex digest of the key and of each array's dtype, shape and bytes."""
-    digest = hashlib.sha256(key.encode())
-    for array in (values, vectors):
-        array = np.ascontiguousarray(array)
-        digest.update(f"{array.dtype.str}{array.shape}".encode())
-        digest.update(array)
-    return digest.hexdigest()
 
 
 def _pencil(mesh):
@@ -115,47 +96,21 @@ def _eigenpair_fault(mesh, values, vectors):
     return None
 
 
-def _read_entry(path, key):
-    """The values, vectors and checksum arrays of a cache file, or a str saying what is wrong with it.
-
-    Raises what reading a damaged file raises (:data:`_READ_ERRORS`). Never unpickles.
-    """
-    # Opened here, not by np.load: it leaves its own file open when the zip turns out bad.
-    with open(path, "rb") as stream:
-        data = np.load(stream, allow_pickle=False)
-        if isinstance(data, np.ndarray):
-            return "holds a single array, not an .npz archive"
-        with data:
-            missing = [name for name in _ARRAYS if name not in data.files]
-            if missing:
-                older = " (an older layout)" if {"values", "vectors"} <= set(data.files) else ""
-                return f"has no {' or '.join(sorted(missing))} array{older}"
-            stored_key = data["key"]
-            if stored_key.shape != () or stored_key.dtype.kind != "U" or str(stored_key) != key:
-                return f"holds the eigenpairs of another mesh (key {str(stored_key)[:40]}, this mesh's is {key})"
-            return data["values"], data["vectors"], data["checksum"]
-
-
 def _verified(path, mesh, key, count):
     """The (values (count,), vectors (|V|, count)) of a cache file, or a str saying what is wrong with it.
 
-    Checked cheapest first: readable, all of :data:`_ARRAYS`, the key, shapes and dtype, the
-    checksum, then the eigenpairs themselves (:func:`_eigenpair_fault`).
+    Checked cheapest first: readable, its key and checksum (:func:`~torchflow._checked_archive.read_checked`),
+    shapes and dtype, then the eigenpairs themselves (:func:`_eigenpair_fault`).
     """
-    try:
-        found = _read_entry(path, key)
-    except _READ_ERRORS as error:
-        return f"cannot be read ({type(error).__name__}: {error})"
+    found = read_checked(path, key, ("values", "vectors"), foreign="the eigenpairs of another mesh")
     if isinstance(found, str):
         return found
-    values, vectors, checksum = found
+    values, vectors = found["values"], found["vectors"]
     if (values.dtype, values.shape, vectors.dtype, vectors.shape) != (
             np.float64, (count,), np.float64, (mesh.n_vertices, count)):
         return (f"holds arrays of the wrong shape or dtype (values {values.dtype} {values.shape}, vectors "
                 f"{vectors.dtype} {vectors.shape}; this mesh and file name need float64 ({count},) and "
                 f"({mesh.n_vertices}, {count}))")
-    if str(checksum) != _checksum(key, values, vectors):
-        return "fails its checksum (its arrays changed after it was written)"
     fault = _eigenpair_fault(mesh, values, vectors)
     return fault if fault is not None else (values, vectors)
 
@@ -184,9 +139,7 @@ def _write_cached(cache_dir, key, values, vectors):
     folder = Path(cache_dir)
     folder.mkdir(parents=True, exist_ok=True)
     values, vectors = np.asarray(values, dtype=np.float64), np.asarray(vectors, dtype=np.float64)
-    with atomic_open(folder / f"lb-eigenpairs-{key}-{len(values)}.npz", "wb") as stream:
-        np.savez(stream, values=values, vectors=vectors, key=np.array(key),
-                 checksum=np.array(_checksum(key, values, vectors)))
+    write_checked(folder / f"lb-eigenpairs-{key}-{len(values)}.npz", key, {"values": values, "vectors": vectors})
 
 
 def _solve_eigenpairs(mesh, count):
