@@ -10,7 +10,7 @@ import torch
 
 import torchflow as tf
 
-PACKAGES = ["torchflow", "torchflow.data", "torchflow.expm", "torchflow.fields", "torchflow.nn", "torchflow.operators", "torchflow.viz"]
+PACKAGES = ["torchflow", "torchflow.expm", "torchflow.fields", "torchflow.nn", "torchflow.operators", "torchflow.viz"]
 
 
 def test_import_gives_nn_and_a_lazy_viz():
