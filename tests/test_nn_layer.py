@@ -153,3 +153,19 @@ def test_an_mlp_field_of_batched_features_is_each_entry_s_field(normalized):
     assert flow(mesh, batched, t=0.1, n=3).shape == (3, 3, mesh.n_vertices, 3)
     with pytest.raises(ValueError, match=r"\(B, 42, 2\)"):
         network(mesh, torch.randn(2, 3, mesh.n_vertices, 2, dtype=torch.float64))
+
+
+def test_warnings_from_inside_the_solves_point_at_the_caller():
+    from torchflow.expm import ExpmToleranceWarning
+    from torchflow.schemes import SchemeWarning
+
+    with pytest.warns(ExpmToleranceWarning) as record:
+        torchflow.expm_multiply(torch.eye(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64), 1.0, tol=1e-30)
+    assert record[0].filename == __file__
+    grid = meshes.grid(4, 4)  # the rotation's thesis flow leaves the box on this grid's corner rows
+    axis = torch.tensor([0.0, 0.0, 1.0], dtype=grid.dtype).expand(grid.n_faces, 3)
+    spin = torchflow.fields.project(grid, torch.linalg.cross(axis, grid.face_centroids, dim=1))
+    for call in (lambda: flow(grid, spin, t=0.4, n=3), lambda: Flow(grid, 0.4, 3)(spin)):
+        with pytest.warns(SchemeWarning) as record:
+            call()
+        assert [r.filename for r in record if issubclass(r.category, SchemeWarning)] == [__file__]

@@ -27,6 +27,8 @@ import warnings
 
 import torch
 
+from .._stack import outside_stacklevel
+
 from .dense import MAX_DENSE_SIZE, expm_multiply_dense, preferred
 from .function import ADJOINTS, differentiable_solve, requires_grad
 from .info import ExpmInfo
@@ -192,7 +194,7 @@ def expm_multiply(
             f"this dtype can reach; solving at its floor {tolerance:.3g} ({TOLERANCE_FLOOR_EPS}·eps, "
             "torchflow.expm.tolerance_floor) instead",
             ExpmToleranceWarning,
-            stacklevel=2,
+            stacklevel=outside_stacklevel(),
         )
     if problem.dtype.is_complex and adjoint == "chebyshev":
         raise ValueError("adjoint='chebyshev' supports real A and B only; use adjoint='solver' (or 'auto')")
@@ -230,7 +232,7 @@ def expm_multiply(
             + ("Use float64, shorter times, or repair the mesh." if problem.dtype == torch.float32
                else "Use shorter times or repair the mesh."),
             ExpmOverflowWarning,
-            stacklevel=2,
+            stacklevel=outside_stacklevel(),
         )
     result = problem.shape_result(result)
     return (result, info) if return_info else result

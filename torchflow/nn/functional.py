@@ -30,6 +30,7 @@ from typing import List
 import torch
 
 from .. import time_grid
+from .._stack import outside_stacklevel
 from ..expm import default_tol, expm_multiply, refuse_transforms, tolerance_floor
 from ..mesh import TriMesh
 from ..operators import CovariantDerivative, StableDerivative, csr_tensor
@@ -245,11 +246,11 @@ def _flow_list(meshes, fields, features, t, n, times, method, tol, batch, scheme
     channels = {X.shape[-1] for pieces in problems for _, _, X, _ in pieces}
     flat_pieces = [piece for pieces in problems for piece in pieces]
     if shared and len(channels) == 1:
-        flat, choices = _solve_schemes(flat_pieces, grids[0], method, tol, batch, scheme, stacklevel=4)
+        flat, choices = _solve_schemes(flat_pieces, grids[0], method, tol, batch, scheme)
     else:
         flat, choices = [], []
         for pieces, grid in zip(problems, grids):
-            outs, mesh_choices = _solve_schemes(pieces, grid, method, tol, batch, scheme, stacklevel=4)
+            outs, mesh_choices = _solve_schemes(pieces, grid, method, tol, batch, scheme)
             flat += outs
             choices += mesh_choices
     per_mesh, start = [], 0
@@ -260,7 +261,7 @@ def _flow_list(meshes, fields, features, t, n, times, method, tol, batch, scheme
     return result, flat, choices, flat_pieces
 
 
-def _solve_schemes(pieces, times, method, tol, batch, scheme, stacklevel=3):
+def _solve_schemes(pieces, times, method, tol, batch, scheme):
     """Outputs (n, |V_b|, C) of the pieces (mesh, v, features, whether the features are the
     positions) under ``scheme``, and a SchemeChoice for each."""
     if scheme == "stable":
@@ -288,7 +289,7 @@ def _solve_schemes(pieces, times, method, tol, batch, scheme, stacklevel=3):
         which = f" (fields {redo[:5]}); field {redo[0]}:" if len(pieces) > 1 else ":"
         warnings.warn(f"scheme='auto' ran the stable derivation for {len(redo)} of {len(pieces)} fields{which} "
                       f"{choices[redo[0]].reason}. FlowInfo.schemes (return_info=True) has each field's scheme.",
-                      SchemeWarning, stacklevel=stacklevel)
+                      SchemeWarning, stacklevel=outside_stacklevel())
         for index, out in zip(redo, _solve_stable([pieces[i] for i in redo], times, method, tol, batch)):
             outputs[index] = out
     return outputs, choices
