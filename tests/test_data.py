@@ -112,9 +112,7 @@ def test_a_dataloader_with_workers_yields_the_same_meshes(files, tmp_path, monke
     dataset = MeshDataset(sources, cache_dir=tmp_path / "cache")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        # spawn: after forked workers, the gloo subprocesses of test_ddp.py (run next in this pytest
-        # process) stalled until their timeout; the cause was not found.
-        loader = DataLoader(dataset, batch_size=1, num_workers=2, collate_fn=collate, multiprocessing_context="spawn")
+        loader = DataLoader(dataset, batch_size=1, num_workers=2, collate_fn=collate)
         loaded = [mesh for batch in loader for mesh in batch]
     assert not dataset._items  # built in the workers only
     assert_same_meshes(loaded, list(dataset))

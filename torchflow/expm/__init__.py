@@ -27,6 +27,7 @@ import warnings
 
 import torch
 
+from .._eager import eager_under_compile
 from .._stack import outside_stacklevel
 
 from .dense import MAX_DENSE_SIZE, expm_multiply_dense, preferred
@@ -54,7 +55,7 @@ METHODS = {
 
 
 # A graph break for torch.compile (adaptive, data-dependent steps): run eagerly inside compiled code.
-@torch.compiler.disable
+@eager_under_compile
 def expm_multiply(
     A, B, t, *, method="krylov", tol=None, adjoint="auto", structure="auto", return_info=False, out=None, **options
 ):

@@ -30,6 +30,7 @@ from typing import List
 import torch
 
 from .. import time_grid
+from .._eager import eager_under_compile
 from .._stack import outside_stacklevel
 from ..expm import default_tol, expm_multiply, refuse_transforms, tolerance_floor
 from ..mesh import TriMesh
@@ -108,9 +109,8 @@ class FlowInfo:
     amplification: List[float]
 
 
-# A graph break for torch.compile: the solve is data-dependent Python (adaptive steps, checks that
-# read values), which dynamo cannot trace; a compiled model runs it eagerly, gradients included.
-@torch.compiler.disable
+# A graph break for torch.compile: a compiled model runs the solve eagerly, gradients included.
+@eager_under_compile
 def flow(mesh, v, features=None, *, t=None, n=None, times=None, method="krylov", tol=None, batch="auto",
          scheme="auto", return_info=False):
     """Transport features along tangent fields: exp(s_i D_v) · features at n times.
